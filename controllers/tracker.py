@@ -1,0 +1,208 @@
+"""The QP tracker: joint-space targets in, joint torques out, every limit respected.
+
+Each control step solves an inverse-dynamics QP over the joint accelerations q̈,
+with the torques given by the rigid-body dynamics τ = M(q) q̈ + h(q, q̇)::
+
+    minimise   ‖q̈ − q̈*‖² + ε‖q̈‖²,   q̈* = Kp (q* − q) + Kd (q̇* − q̇)
+    subject to |M q̈ + h| ≤ τ_max               (actuator limits)
+               |q̇ + q̈ dt| ≤ v_max              (velocity after the step)
+               next velocity lets the joint stop before q_min/q_max (braking margin)
+
+The gripper, a single force-driven opening, is a clipped PD law beside the QP.
+A solver failure or an infeasible QP never raises: the command falls back to
+gravity compensation with damping, clipped to the torque limits, and says so in
+its status. Malformed input (a target of the wrong shape, NaN) raises
+``InputError``, since that is a bug in the caller, not a state of the robot.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from controllers.arm import Arm, ArmState, is_finite
+from controllers.exceptions import ConfigError, InputError
+from controllers.fused import FusedOsqpTracking
+from controllers.limits import Limit, PositionLimit, TorqueLimit, VelocityLimit
+from controllers.problem import QPProblem, stack
+from controllers.solvers import OsqpSolver, Solver, make_solver
+from controllers.tasks import AccelerationRegularisation, AccelerationTask, Task
+
+
+def _per_joint(value: float | Sequence[float], n: int, name: str, allow_zero: bool = False) -> np.ndarray:
+    arr = (
+        np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+        if np.ndim(value) == 0
+        else np.asarray(value, dtype=float)
+    )
+    if arr.shape != (n,):
+        raise ConfigError(f"{name} must be a number or {n} numbers, got {value!r}")
+    bad = (arr < 0) if allow_zero else (arr <= 0)
+    if np.any(bad) or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr}")
+    return arr
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Gains and limits of the QP tracker.
+
+    kp [1/s²], kd [1/s]: PD gains of the reference acceleration (a number or one per
+    joint); dt [s]: control period; braking [rad/s²]: deceleration the position limit
+    plans with; position_margin [rad]: kept clear of each joint range; solver: 'osqp'
+    (direct, default) or 'qp:<backend>'; gripper_kp [N/m], gripper_kd [N s/m];
+    fallback_damping [Nm s/rad] for the safe fallback.
+    """
+
+    kp: float | tuple[float, ...] = 400.0
+    kd: float | tuple[float, ...] = 40.0
+    dt: float = 0.002
+    braking: float | tuple[float, ...] = (5.0, 5.0, 5.0, 5.0, 10.0, 10.0, 10.0)
+    position_margin: float = 0.03
+    regularisation: float = 1e-6
+    solver: str = "osqp"
+    gripper_kp: float = 2000.0
+    gripper_kd: float = 40.0
+    fallback_damping: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.dt <= 0.1):
+            raise ConfigError(f"dt must be in (0, 0.1] s, got {self.dt}")
+        if not (np.isfinite(self.regularisation) and self.regularisation > 0):
+            raise ConfigError(f"regularisation must be positive and finite, got {self.regularisation}")
+        for name in ("gripper_kp", "gripper_kd", "fallback_damping"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be non-negative and finite, got {v}")
+        for name in ("kp", "kd", "braking"):
+            v = getattr(self, name)
+            if np.any(np.asarray(v, dtype=float) < 0) or not np.all(np.isfinite(np.asarray(v, dtype=float))):
+                raise ConfigError(f"{name} must be non-negative and finite, got {v}")
+
+
+@dataclass(frozen=True)
+class TrackingTarget:
+    """q: (n,) joint positions [rad]; qd: (n,) joint velocities [rad/s] or None (zero);
+    gripper: opening [m] or None (keep the gripper force at zero)."""
+
+    q: np.ndarray
+    qd: np.ndarray | None = None
+    gripper: float | None = None
+
+
+@dataclass(slots=True)
+class Command:
+    """torques: (n,) [Nm], always within the actuator limits; gripper_force [N];
+    status: 'solved', 'solved inaccurate' or 'fallback: <why>'; iterations and
+    solve_time [s] of the QP; qdd: (n,) planned accelerations (NaN on fallback)."""
+
+    torques: np.ndarray
+    gripper_force: float
+    status: str
+    iterations: int
+    solve_time: float
+    qdd: np.ndarray = field(repr=False)
+
+    @property
+    def ok(self) -> bool:
+        return not self.status.startswith("fallback")
+
+
+class QPTracker:
+    """Follows joint-space targets with torques; see the module docstring."""
+
+    def __init__(self, arm: Arm, config: TrackerConfig | None = None, solver: Solver | None = None) -> None:
+        self.arm = arm
+        self.config = config = config or TrackerConfig()
+        n = arm.n
+        self.kp = _per_joint(config.kp, n, "kp")
+        self.kd = _per_joint(config.kd, n, "kd", allow_zero=True)
+        self.tasks: list[Task] = [AccelerationTask(1.0), AccelerationRegularisation(config.regularisation)]
+        self.limits: list[Limit] = [
+            TorqueLimit(),
+            VelocityLimit(),
+            PositionLimit(_per_joint(config.braking, n, "braking"), config.position_margin),
+        ]
+        self.solver = solver or make_solver(config.solver)
+        self._q_lo = arm.q_min + config.position_margin
+        self._q_hi = arm.q_max - config.position_margin
+        # The default problem on direct OSQP runs through the in-place kernel; a
+        # custom task or limit list, or any other back-end, uses ``build``.
+        self._fused: FusedOsqpTracking | None = None
+        if solver is None and config.solver == "osqp":
+            assert isinstance(self.solver, OsqpSolver)
+            position = self.limits[-1]
+            assert isinstance(position, PositionLimit)
+            self._fused = FusedOsqpTracking(arm, position, 1.0 + config.regularisation, self.solver.settings)
+        self._default_pieces = (list(self.tasks), list(self.limits))
+
+    def check_target(self, target: TrackingTarget) -> None:
+        """Raise InputError unless the target has the arm's shape and finite values."""
+        n = self.arm.n
+        for name, value in (("q", target.q), ("qd", target.qd)):
+            if value is None:
+                continue
+            if np.shape(value) != (n,):
+                raise InputError(f"target.{name} has shape {np.shape(value)}, expected ({n},)")
+            if not is_finite(value):
+                raise InputError(f"target.{name} is not finite: {np.asarray(value)}")
+        if target.gripper is not None and not np.isfinite(target.gripper):
+            raise InputError(f"target.gripper must be a finite opening [m], got {target.gripper}")
+
+    def reference_acceleration(self, state: ArmState, target: TrackingTarget) -> np.ndarray:
+        """q̈* = Kp (q* − q) + Kd (q̇* − q̇), with q* clipped into the joint ranges less the margin."""
+        q_star = np.minimum(np.maximum(target.q, self._q_lo), self._q_hi)
+        if target.qd is None:
+            return self.kp * (q_star - state.q) - self.kd * state.qd
+        return self.kp * (q_star - state.q) + self.kd * (target.qd - state.qd)
+
+    def build(self, state: ArmState, target: TrackingTarget) -> QPProblem:
+        """The QP of this control step over q̈ (n,), without solving it."""
+        n = self.arm.n
+        ref = self.reference_acceleration(state, target)
+        objectives = [t.objective(state, ref) for t in self.tasks]
+        constraints = [lim.constraint(self.arm, state, self.config.dt) for lim in self.limits]
+        return stack(n, objectives, constraints)
+
+    def gripper_force(self, state: ArmState, opening: float | None) -> float:
+        if opening is None or self.arm.gripper is None:
+            return 0.0
+        c = self.config
+        target = min(max(float(opening), 0.0), self.arm.gripper.max_opening)
+        f = c.gripper_kp * (target - state.gripper) - c.gripper_kd * state.gripper_vel
+        return min(max(f, -self.arm.gripper_force), self.arm.gripper_force)
+
+    def fallback(self, state: ArmState, reason: str, gripper_force: float = 0.0) -> Command:
+        """Gravity compensation with damping, clipped to the torque limits."""
+        tau = state.bias - self.config.fallback_damping * state.qd
+        if not np.all(np.isfinite(tau)):
+            tau = np.zeros(self.arm.n)
+        tau = np.clip(tau, -self.arm.tau_max, self.arm.tau_max)
+        nan = np.full(self.arm.n, np.nan)
+        return Command(tau, gripper_force, f"fallback: {reason}", 0, 0.0, nan)
+
+    def command(self, state: ArmState, target: TrackingTarget) -> Command:
+        """Torques for this control step. Raises InputError on malformed input only."""
+        self.arm.check_state(state)
+        self.check_target(target)
+        grip = self.gripper_force(state, target.gripper)
+        if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:
+            solution = self._fused.solve(state, self.reference_acceleration(state, target), self.config.dt)
+        else:
+            solution = self.solver.solve(self.build(state, target))
+        if not solution.success:
+            self.solver.reset()
+            return self.fallback(state, f"solver {self.solver.name}: {solution.status}", grip)
+        qdd = solution.x
+        tau_max = self.arm.tau_max
+        tau = np.minimum(np.maximum(state.mass_matrix @ qdd + state.bias, -tau_max), tau_max)
+        return Command(tau, grip, solution.status, solution.iterations, solution.solve_time, qdd)
+
+    def apply(self, command: Command, data: mujoco.MjData) -> None:
+        """Write the command into ``data.ctrl``."""
+        data.ctrl[self.arm.actuator_idx] = command.torques
+        if self.arm.gripper is not None:
+            data.ctrl[self.arm.gripper_actuator_idx] = command.gripper_force
