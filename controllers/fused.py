@@ -31,12 +31,13 @@ class FusedOsqpTracking:
 
     name = "osqp"
 
-    def __init__(self, arm: Arm, position_limit: PositionLimit, weight: float, settings: dict[str, object]) -> None:
-        import osqp
-
+    def __init__(
+        self, arm: Arm, position_limit: PositionLimit, weight: float, settings: dict[str, object], shortcut: bool = True
+    ) -> None:
         n = self.n = arm.n
+        self.shortcut = shortcut
         self.arm, self.position_limit = arm, position_limit
-        self.w = 2.0 * weight  # P = 2 (1 + ε) I stays constant; only q, A, l, u change
+        self.w = 2.0 * weight  # P = 2 (1 + ε) I stays constant; q = −2 q̈*; only q, A, l, u change
         margin = position_limit.margin
         self._neg_tau = -arm.tau_max
         self._sign = np.concatenate((-np.ones(n), np.ones(n)))
@@ -45,21 +46,40 @@ class FusedOsqpTracking:
         self._v2 = np.concatenate((arm.velocity_limits, arm.velocity_limits))
         self._a_block = np.ones((n, n + 1))  # column j of A in CSC order: M[:, j], then the 1 of row n + j
         self._lower = np.empty(2 * n)
+        self._rows = np.empty(2 * n)
         self._upper = np.empty(2 * n)
+        self._settings = settings
+        self._setup()
+
+    def _setup(self) -> None:
+        import osqp
+
+        n = self.n
         pattern = np.vstack([np.ones((n, n)), np.eye(n)])
-        P0 = sp.csc_matrix(self.w * np.eye(n))
-        A0 = sp.csc_matrix(pattern)
         wrapper = osqp.OSQP()
-        wrapper.setup(P0, np.zeros(n), A0, -np.ones(2 * n), np.ones(2 * n), **settings)
+        wrapper.setup(
+            sp.csc_matrix(self.w * np.eye(n)),
+            np.zeros(n),
+            sp.csc_matrix(pattern),
+            -np.ones(2 * n),
+            np.ones(2 * n),
+            **self._settings,
+        )
         self._wrapper, self._solver = wrapper, wrapper._solver
-        self._inf = float(wrapper.constant("OSQP_INFTY"))
 
     def fill(self, state: ArmState, reference: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
         """q, A's values, l and u in OSQP's storage order."""
+        lo, up = self.bounds(state, dt)
+        return (*self._matrices(state, reference), lo, up)
+
+    def _matrices(self, state: ArmState, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._a_block[:, : self.n] = state.mass_matrix.T
+        return -2.0 * reference, self._a_block.ravel()
+
+    def bounds(self, state: ArmState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """l and u (2n,): torque rows, then the acceleration bounds."""
         n, arm = self.n, self.arm
-        M, h = state.mass_matrix, state.bias
-        q = -self.w * reference
-        self._a_block[:, :n] = M.T
+        h = state.bias
         lo, up = self._lower, self._upper
         np.subtract(self._neg_tau, h, out=lo[:n])
         np.subtract(arm.tau_max, h, out=up[:n])
@@ -72,10 +92,19 @@ class FusedOsqpTracking:
         np.subtract(-speed[n:], qd, out=lo[n:])
         lo[n:] /= dt
         up[n:] /= dt
-        return q, self._a_block.ravel(), lo, up
+        return lo, up
 
     def solve(self, state: ArmState, reference: np.ndarray, dt: float) -> Solution:
         start = time.perf_counter()
+        if self.shortcut:
+            # P is diagonal, so the unconstrained minimiser is q̈*/(1 + ε); when it meets every
+            # row it is the QP's exact optimum and OSQP has nothing to add.
+            x = reference * (2.0 / self.w)
+            lo, up = self.bounds(state, dt)
+            n = self.n
+            ax = state.mass_matrix @ x
+            if np.all(lo[:n] <= ax) and np.all(ax <= up[:n]) and np.all(lo[n:] <= x) and np.all(x <= up[n:]):
+                return Solution(x, True, "solved (unconstrained)", 0, time.perf_counter() - start)
         q, ax, lo, up = self.fill(state, reference, dt)
         s = self._solver
         s.update_data_vec(q=q, l=lo, u=up)
@@ -86,8 +115,10 @@ class FusedOsqpTracking:
         ok = info.status_val in _OSQP_OK and is_finite(x)
         if not ok:
             x = np.full(self.n, np.nan)
-            s.warm_start(x=np.zeros(self.n), y=np.zeros(2 * self.n))
+            self._setup()
         return Solution(x, bool(ok), str(info.status), int(info.iter), time.perf_counter() - start)
 
     def reset(self) -> None:
-        self._solver.warm_start(x=np.zeros(self.n), y=np.zeros(2 * self.n))
+        """A fresh set-up: no warm start and OSQP's step size back to its default, so an
+        episode's commands do not depend on the one before."""
+        self._setup()

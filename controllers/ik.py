@@ -41,7 +41,7 @@ class IKConfig:
     gain: float = 1.0
     position_weight: float = 1.0
     orientation_weight: float = 0.1
-    posture_weight: float = 1e-3
+    posture_weight: float = 1e-4  # larger pulls the pose off target: one redundant DoF only
     damping: float = 1e-5
     position_margin: float = 0.05
     solver: str = "osqp"

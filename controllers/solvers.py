@@ -11,9 +11,10 @@ problem. A failed solve is a ``Solution`` with ``success=False``, never an excep
 from __future__ import annotations
 
 import time
+import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -109,6 +110,15 @@ class OsqpSolver(Solver):
 
     def solve(self, problem: QPProblem) -> Solution:
         start = time.perf_counter()
+        if not problem.feasible_bounds():
+            return Solution(np.full(problem.n, np.nan), False, "infeasible: empty bound interval", 0, 0.0)
+        try:
+            return self._solve(problem, start)
+        except Exception as err:  # OSQP's data validation or set-up failed: a result, not a crash
+            self.reset()
+            return Solution(np.full(problem.n, np.nan), False, f"error: {err}", 0, time.perf_counter() - start)
+
+    def _solve(self, problem: QPProblem, start: float) -> Solution:
         n = problem.n
         bounded = np.flatnonzero(np.isfinite(problem.lb) | np.isfinite(problem.ub))
         A = np.concatenate([problem.A, np.eye(n)[bounded]]) if bounded.size else problem.A
@@ -143,7 +153,12 @@ class OsqpSolver(Solver):
 class QpsolversSolver(Solver):
     """Any solver that ``qpsolvers`` knows, by its qpsolvers name."""
 
-    def __init__(self, backend: str) -> None:
+    # qpsolvers passes these through; its OSQP defaults are loose for joint-space control.
+    DEFAULT_OPTIONS: ClassVar[dict[str, dict[str, Any]]] = {
+        "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True, "verbose": False},
+    }
+
+    def __init__(self, backend: str, **options: Any) -> None:
         import qpsolvers
 
         if backend not in qpsolvers.available_solvers:
@@ -152,6 +167,7 @@ class QpsolversSolver(Solver):
             )
         self.backend = backend
         self.name = f"qp:{backend}"
+        self.options = {**self.DEFAULT_OPTIONS.get(backend, {}), **options}
         self._x: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -163,7 +179,9 @@ class QpsolversSolver(Solver):
         start = time.perf_counter()
         qp = _to_qpsolvers(problem)
         try:
-            sol = qpsolvers.solve_problem(qp, solver=self.backend, initvals=self._x)
+            with warnings.catch_warnings():  # qpsolvers warns that it converts to sparse for OSQP
+                warnings.simplefilter("ignore")
+                sol = qpsolvers.solve_problem(qp, solver=self.backend, initvals=self._x, **self.options)
             ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
             status = "solved" if ok else "not found"
         except Exception as err:  # a back-end failure is a result here, not a crash
@@ -217,5 +235,5 @@ def make_solver(name: str, **options: Any) -> Solver:
     if name == "osqp":
         return OsqpSolver(**options)
     if name.startswith("qp:"):
-        return QpsolversSolver(name[3:])
+        return QpsolversSolver(name[3:], **options)
     raise UnknownNameError(f"unknown solver {name!r}; expected 'osqp' or 'qp:<backend>', e.g. one of {list(SOLVERS)}")

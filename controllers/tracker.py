@@ -54,7 +54,9 @@ class TrackerConfig:
     joint); dt [s]: control period; braking [rad/s²]: deceleration the position limit
     plans with; position_margin [rad]: kept clear of each joint range; solver: 'osqp'
     (direct, default) or 'qp:<backend>'; gripper_kp [N/m], gripper_kd [N s/m];
-    fallback_damping [Nm s/rad] for the safe fallback.
+    fallback_damping [Nm s/rad] for the safe fallback; unconstrained_shortcut: on the
+    default OSQP path, return the unconstrained minimiser without calling OSQP when it
+    already meets every constraint (it is then the exact optimum).
     """
 
     kp: float | tuple[float, ...] = 400.0
@@ -65,10 +67,13 @@ class TrackerConfig:
     regularisation: float = 1e-6
     solver: str = "osqp"
     gripper_kp: float = 2000.0
-    gripper_kd: float = 40.0
+    gripper_kd: float = 10.0
     fallback_damping: float = 5.0
+    unconstrained_shortcut: bool = True
 
     def __post_init__(self) -> None:
+        # The gripper's derivative term is explicit: keep gripper_kd · dt well below twice the
+        # moving mass of the fingers (≈ 0.05 kg for the Panda), or the fingers chatter.
         if not (0 < self.dt <= 0.1):
             raise ConfigError(f"dt must be in (0, 0.1] s, got {self.dt}")
         if not (np.isfinite(self.regularisation) and self.regularisation > 0):
@@ -136,8 +141,16 @@ class QPTracker:
             assert isinstance(self.solver, OsqpSolver)
             position = self.limits[-1]
             assert isinstance(position, PositionLimit)
-            self._fused = FusedOsqpTracking(arm, position, 1.0 + config.regularisation, self.solver.settings)
+            self._fused = FusedOsqpTracking(
+                arm, position, 1.0 + config.regularisation, self.solver.settings, config.unconstrained_shortcut
+            )
         self._default_pieces = (list(self.tasks), list(self.limits))
+
+    def reset(self) -> None:
+        """Forget solver state (warm start, adapted step sizes): call at the start of an episode."""
+        self.solver.reset()
+        if self._fused is not None:
+            self._fused.reset()
 
     def check_target(self, target: TrackingTarget) -> None:
         """Raise InputError unless the target has the arm's shape and finite values."""
@@ -184,21 +197,28 @@ class QPTracker:
         nan = np.full(self.arm.n, np.nan)
         return Command(tau, gripper_force, f"fallback: {reason}", 0, 0.0, nan)
 
-    def command(self, state: ArmState, target: TrackingTarget) -> Command:
-        """Torques for this control step. Raises InputError on malformed input only."""
-        self.arm.check_state(state)
-        self.check_target(target)
+    def command(self, state: ArmState, target: TrackingTarget, validate: bool = True) -> Command:
+        """Torques for this control step. Raises InputError on malformed input only.
+
+        ``validate=False`` skips the input checks, for a caller that checked the target
+        once per frame and builds the state itself (``Arm.read_state``); the torques are
+        still guarded: a non-finite result gives the fallback."""
+        if validate:
+            self.arm.check_state(state)
+            self.check_target(target)
         grip = self.gripper_force(state, target.gripper)
         if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:
             solution = self._fused.solve(state, self.reference_acceleration(state, target), self.config.dt)
         else:
             solution = self.solver.solve(self.build(state, target))
         if not solution.success:
-            self.solver.reset()
+            self.solver.reset()  # the fused kernel resets itself
             return self.fallback(state, f"solver {self.solver.name}: {solution.status}", grip)
         qdd = solution.x
         tau_max = self.arm.tau_max
         tau = np.minimum(np.maximum(state.mass_matrix @ qdd + state.bias, -tau_max), tau_max)
+        if not is_finite(tau):
+            return self.fallback(state, "non-finite torques", grip)
         return Command(tau, grip, solution.status, solution.iterations, solution.solve_time, qdd)
 
     def apply(self, command: Command, data: mujoco.MjData) -> None:

@@ -17,8 +17,10 @@ is ``env.goal`` after ``reset``.
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -26,7 +28,7 @@ import numpy as np
 
 from controllers import PoseTarget
 from sims import scene
-from sims.exceptions import InvalidActionError
+from sims.exceptions import InvalidActionError, SimError
 from sims.robot import HOME, down_with_yaw, panda_arm, panda_ik
 from sims.tasks import Task, make_task
 
@@ -42,11 +44,25 @@ class Goal:
     instruction: str
 
 
+_OPEN_RENDERERS: weakref.WeakSet[Renderer] = weakref.WeakSet()
+_EXIT_HOOK: list[bool] = []
+
+
+def _close_renderers() -> None:
+    """Free GL contexts before the EGL display goes away at interpreter exit."""
+    for r in list(_OPEN_RENDERERS):
+        r.close()
+
+
 class Renderer:
     """Off-screen camera frames with shadows, reflections and skybox off (for speed)."""
 
     def __init__(self, model: mujoco.MjModel, size: int, camera: str = scene.CAMERA) -> None:
         self._renderer = mujoco.Renderer(model, size, size)
+        _OPEN_RENDERERS.add(self)
+        if not _EXIT_HOOK:  # after the GL back-end's own exit hook, so that ours runs first
+            atexit.register(_close_renderers)
+            _EXIT_HOOK.append(True)
         flags = self._renderer.scene.flags
         for flag in (
             mujoco.mjtRndFlag.mjRND_SHADOW,
@@ -62,12 +78,13 @@ class Renderer:
 
     def close(self) -> None:
         self._renderer.close()
+        _OPEN_RENDERERS.discard(self)
 
 
 class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     """A Panda task driven by joint torques; see the module docstring."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012 (gymnasium's convention)
 
     def __init__(
         self,
@@ -95,8 +112,8 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._view: Renderer | None = None
         self._ik = panda_ik(self.arm, dt=0.2)
         self.goal: Goal | None = None
-        tau = np.concatenate([self.arm.tau_max, [self.arm.gripper_force]])
-        self.action_space = gym.spaces.Box(-tau, tau, dtype=np.float64)
+        self._ctrl_limit = np.concatenate([self.arm.tau_max, [self.arm.gripper_force]])
+        self.action_space = gym.spaces.Box(-self._ctrl_limit, self._ctrl_limit, dtype=np.float64)
         spaces: dict[str, gym.spaces.Space[Any]] = {}
         if self.image_size:
             spaces["agentview_rgb"] = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
@@ -109,7 +126,7 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             ee_ori=gym.spaces.Box(-inf, inf, (4,), np.float64),
             object_state=gym.spaces.Box(-inf, inf, (self.task.object_state_dim,), np.float64),
         )
-        self.observation_space = gym.spaces.Dict(spaces)
+        self.observation_space = gym.spaces.Dict(spaces)  # type: ignore[assignment]
 
     # --- physics accessors -------------------------------------------------
     def begin_control_step(self) -> None:
@@ -142,7 +159,13 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     def _camera_frame(self, data: mujoco.MjData) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = Renderer(self.model, self.image_size, self._camera)
+            try:
+                self._renderer = Renderer(self.model, self.image_size, self._camera)
+            except Exception as err:
+                raise SimError(
+                    f"cannot create an off-screen renderer ({err}); set MUJOCO_GL=egl before mujoco is first "
+                    "imported, or pass image_size=0 for observations without images"
+                ) from err
         return self._renderer(data)
 
     @property
@@ -177,14 +200,14 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise InvalidActionError(
                 f"action must be 8 finite values (7 torques [Nm], gripper force [N]), got {action!r}"
             )
-        ctrl = np.clip(ctrl, self.action_space.low, self.action_space.high)
+        ctrl = np.clip(ctrl, -self._ctrl_limit, self._ctrl_limit)
         self.begin_control_step()
         self.end_control_step(ctrl)
         obs = self.observe()
         reward, terminated, truncated, info = self.evaluate()
         return obs, reward, terminated, truncated, info
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         if self._view is None:

@@ -10,6 +10,7 @@ back to the tracker's safe command and reports the fault in ``info``.
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -21,6 +22,14 @@ from sims.env import PandaEnv
 from sims.robot import panda_tracker
 
 VIOLATION_TOL = 1e-3  # [rad] beyond a joint range counts as a violation
+
+
+@dataclass
+class FrameStats:
+    """Timing of the last frame (kept out of ``info``, which must be deterministic):
+    solve_us: QP solve time of each control step [µs]."""
+
+    solve_us: list[float] = field(default_factory=list)
 
 
 class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray]):
@@ -50,6 +59,12 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
             dtype=np.float64,
         )
         self.metadata = {**base.metadata, "render_fps": self.frame_rate}
+        self.stats = FrameStats()
+        self._q_lo, self._q_hi = arm.q_min - VIOLATION_TOL, arm.q_max + VIOLATION_TOL
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        self.tracker.reset()
+        return self.env.reset(**kwargs)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         base, arm, tracker = self.base, self.base.arm, self.tracker
@@ -74,7 +89,7 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
                 cmd = tracker.fallback(state, fault or "no target")
             else:
                 try:
-                    cmd = tracker.command(state, target)
+                    cmd = tracker.command(state, target, validate=False)
                 except ControllerError as err:  # a state the tracker cannot use: hold safely
                     fault = f"tracker: {err}"
                     cmd = tracker.fallback(state, fault)
@@ -84,16 +99,16 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
             ctrl[7] = cmd.gripper_force
             base.end_control_step(ctrl)
             q = base.data.qpos[arm.qpos_idx]
-            violations += int(np.any(q < arm.q_min - VIOLATION_TOL) or np.any(q > arm.q_max + VIOLATION_TOL))
+            violations += bool((np.maximum(self._q_lo - q, q - self._q_hi) > 0.0).any())
         obs = base.observe()
         reward, terminated, truncated, info = base.evaluate()
         info.update(
             qp_status=dict(statuses),
-            solve_us_median=float(np.median(solve_us)),
             limit_violations=violations,
             tracking_error=float(np.max(np.abs(target.q - obs["joint_states"])))
             if target is not None
             else float("nan"),
             fault=fault,
         )
+        self.stats = FrameStats(solve_us)
         return obs, reward, terminated, truncated, info

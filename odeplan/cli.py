@@ -1,0 +1,181 @@
+"""The ``odeplan`` command line.
+
+This is the one module of ``odeplan`` that may import ``sims`` and
+``controllers``, and it does so inside the commands that need them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from odeplan.exceptions import OdeplanError, UsageError
+
+TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _image_size(text: str) -> int:
+    value = int(text)
+    if value != 0 and not 16 <= value <= 1024:
+        raise argparse.ArgumentTypeError(f"image size must be 0 (no images) or in [16, 1024], got {value}")
+    return value
+
+
+def _rate(text: str) -> float:
+    value = float(text)
+    if not 1.0 <= value <= 500.0:
+        raise argparse.ArgumentTypeError(f"frame rate must be in [1, 500] Hz, got {value}")
+    return value
+
+
+def write_json(path: str | None, payload: dict[str, Any]) -> None:
+    """Write ``payload`` as JSON (atomically: temporary file, then rename)."""
+    if not path:
+        return
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out}")
+
+
+def table(rows: list[list[Any]], header: list[str]) -> str:
+    """A markdown table."""
+
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+# --- commands ---------------------------------------------------------------------------
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from sims.collect import collect
+
+    summary = collect(
+        args.task,
+        args.episodes,
+        args.out,
+        image_size=args.image_size,
+        frame_rate=args.frame_rate,
+        seed=args.seed,
+        keep_failures=args.keep_failures,
+        progress=not args.quiet,
+    )
+    print(
+        f"{summary['path']}: {summary['episodes']} episodes "
+        f"({summary['successes']}/{summary['attempts']} expert successes this run)"
+    )
+    return 0 if summary["episodes"] >= args.episodes else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from sims import bench
+
+    if args.what == "tracker":
+        result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
+        rows = [
+            [name, r["median_us"], r["p99_us"], r.get("violations", ""), r.get("tracking_error_rad", "")]
+            for name, r in result["backends"].items()
+        ]
+        print(table(rows, ["backend", "median µs", "p99 µs", "violations", "tracking error rad"]))
+        print(
+            f"default (osqp direct): unconstrained minimiser taken in {result['unconstrained_fraction']:.0%} of steps"
+        )
+    elif args.what == "sim":
+        result = bench.bench_sim(args.task, seconds=args.seconds, progress=not args.quiet)
+        print(table([[result["task"], result["realtime_factor"], result["render_ms"]]], ["task", "RTF", "render ms"]))
+    else:
+        tasks = [args.task] if args.task else list(TASK_CHOICES)
+        result = bench.bench_experts(tasks, seeds=args.seeds, progress=not args.quiet)
+        rows = [[t, result["success"][t], result["time_to_success_s"][t], result["limit_violations"][t]] for t in tasks]
+        print(table(rows, ["task", "success", "time to success s", "limit violations"]))
+    write_json(args.json, result)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sims.demo import run_demo
+
+    summary = run_demo(args.task, args.episodes, video=args.video, seed=args.seed, progress=not args.quiet)
+    print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
+    write_json(args.json, summary)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="odeplan", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="record scripted-expert demonstrations to HDF5")
+    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--episodes", type=_positive_int, default=200, help="episodes the file should hold")
+    p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
+    p.add_argument("--image-size", type=_image_size, default=64)
+    p.add_argument("--frame-rate", type=_rate, default=20.0, help="[Hz]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts")
+    p.add_argument("what", choices=("tracker", "sim", "experts"))
+    p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
+    p.add_argument("--steps", type=_positive_int, default=2000, help="tracker: control steps per repeat")
+    p.add_argument("--repeats", type=_positive_int, default=3, help="tracker: repeats")
+    p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
+    p.add_argument("--seeds", type=_positive_int, default=100, help="experts: seeds per task")
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
+    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--episodes", type=_positive_int, default=3)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--video", default="runs/demo.mp4")
+    p.add_argument("--json", default="runs/demo.json")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "what", None) == "sim" and args.task is None:
+        args.task = "push"
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted; finished work was kept", file=sys.stderr)
+        return 130
+    except (OdeplanError, UsageError, ValueError, KeyError, OSError) as err:
+        print(f"odeplan {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""Rolling out a policy in a tracked Panda task, and recording demonstrations."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sims import scene
+from sims.env import PandaEnv
+from sims.experts import make_expert
+from sims.recorder import Episode, EpisodeWriter
+from sims.tracking import TargetTracking
+
+Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
+
+
+@dataclasses.dataclass
+class Rollout:
+    """A finished episode and what the control loop saw along it."""
+
+    episode: Episode
+    frames: list[np.ndarray]
+    qp_status: Counter[str]
+    limit_violations: int
+    faults: int
+    tracking_error: float  # [rad] mean over frames of the largest joint error
+    solve_us: list[float]
+
+
+def rollout(env: TargetTracking, seed: int, policy: Policy | None = None, keep_frames: bool = False) -> Rollout:
+    """One episode from ``seed``: the scripted expert drives unless ``policy`` is given.
+
+    The terminal observation is recorded too (holding the last action), so the
+    file shows the state the episode ended in."""
+    base: PandaEnv = env.base
+    obs, _ = env.reset(seed=seed)
+    act: Policy
+    if policy is None:
+        expert = make_expert(base, env.frame_rate)
+        expert.reset(obs)
+        act = expert.act
+    else:
+        act = policy
+    goal = base.goal
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    actions, rewards, dones, times, states = [], [], [], [], []
+    statuses: Counter[str] = Counter()
+    violations = faults = 0
+    errors: list[float] = []
+    solve_us: list[float] = []
+    frames: list[np.ndarray] = []
+    info: dict[str, Any] = {"success": False}
+    while True:
+        action = np.asarray(act(obs), dtype=np.float64)
+        for k, v in obs.items():
+            rows[k].append(v)
+        if keep_frames:
+            _keep_frame(frames, base, obs)
+        times.append(base.time)
+        states.append(np.concatenate([base.data.qpos, base.data.qvel]))
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        dones.append(terminated)
+        statuses.update(info["qp_status"])
+        violations += info["limit_violations"]
+        faults += info["fault"] is not None
+        errors.append(info["tracking_error"])
+        solve_us.extend(env.stats.solve_us)
+        if terminated or truncated:
+            break
+    for k, v in obs.items():
+        rows[k].append(v)
+    times.append(base.time)
+    states.append(np.concatenate([base.data.qpos, base.data.qvel]))
+    actions.append(actions[-1])
+    rewards.append(rewards[-1])
+    dones.append(True)
+    if keep_frames:
+        _keep_frame(frames, base, obs)
+    goal_obs = dict(goal.state) if goal is not None else {}
+    if goal is not None and goal.image is not None:
+        goal_obs["agentview_rgb"] = goal.image
+    episode = Episode(
+        obs={k: np.stack(v) for k, v in rows.items()},
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        dones=np.asarray(dones, dtype=np.uint8),
+        timestamps=np.asarray(times, dtype=np.float64),
+        states=np.stack(states),
+        goal=goal_obs,
+        seed=seed,
+        success=bool(info["success"]),
+    )
+    return Rollout(
+        episode, frames, statuses, violations, faults, float(np.nanmean(errors)) if errors else 0.0, solve_us
+    )
+
+
+def _keep_frame(frames: list[np.ndarray], base: PandaEnv, obs: dict[str, np.ndarray]) -> None:
+    """The viewer's frame when the environment renders, else the camera observation."""
+    frame = base.render() if base.render_mode == "rgb_array" else obs.get("agentview_rgb")
+    if frame is not None:
+        frames.append(frame)
+
+
+def env_args(task: str, image_size: int, frame_rate: float) -> dict[str, Any]:
+    return {
+        "env_name": task,
+        "type": "odeplan",
+        "env_kwargs": {"task": task, "image_size": image_size},
+        "frame_rate": frame_rate,
+        "physics_rate": 1.0 / scene.PHYSICS_DT,
+        "action": "joint position targets (7) [rad] and gripper opening [m], followed by the QP tracker",
+    }
+
+
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    image_size: int = 64,
+    frame_rate: float = 20.0,
+    seed: int = 0,
+    keep_failures: bool = False,
+    max_attempts: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Record ``episodes`` expert demonstrations into ``out`` (resumes a partial file).
+
+    Attempt j uses seed ``seed + j``; failed attempts are skipped unless
+    ``keep_failures``. Returns a summary (episodes in the file, attempts, successes)."""
+    env = TargetTracking(PandaEnv(task, image_size=image_size), frame_rate=frame_rate)
+    writer = EpisodeWriter(
+        out,
+        env_args(env.base.task.name, image_size, env.frame_rate),
+        {"language_instruction": env.base.task.instruction, "task": env.base.task.name},
+    )
+    attempts = successes = 0
+    next_seed = max([seed - 1, *writer.seeds]) + 1
+    limit = max_attempts if max_attempts is not None else 3 * episodes + 10
+    bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"collect {task}", disable=not progress)
+    try:
+        while writer.count < episodes and attempts < limit:
+            result = rollout(env, next_seed)
+            attempts += 1
+            next_seed += 1
+            successes += result.episode.success
+            if result.episode.success or keep_failures:
+                writer.add(result.episode)
+                bar.update(1)
+            bar.set_postfix(success=f"{successes}/{attempts}")
+    finally:
+        bar.close()
+        total = writer.close()
+        env.close()
+    return {"episodes": total, "attempts": attempts, "successes": successes, "path": str(out)}

@@ -1,0 +1,47 @@
+"""Differential IK: converges on reachable poses and never leaves the joint ranges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers import DiffIK, IKConfig, InputError, PoseTarget
+from controllers.ik import orientation_error
+from sims.robot import HOME, down_with_yaw
+
+
+@pytest.mark.parametrize("goal", [(0.5, 0.2, 0.2), (0.35, -0.25, 0.1), (0.6, 0.0, 0.35)])
+def test_reaches_pose_within_tolerance(panda, goal):
+    _, _, arm = panda
+    ik = DiffIK(arm, IKConfig(dt=0.1))
+    target = PoseTarget(np.array(goal), down_with_yaw(0.4))
+    q = HOME.copy()
+    for _ in range(60):
+        q = ik.solve(q, target, posture=HOME).q
+    pos, quat, _, _ = ik.forward(q)
+    assert np.linalg.norm(pos - goal) < 1e-3
+    assert np.linalg.norm(orientation_error(target.quat, quat)) < 1e-2
+
+
+def test_unreachable_target_keeps_joints_in_range_and_steps_bounded(panda):
+    _, _, arm = panda
+    config = IKConfig(dt=0.05)
+    ik = DiffIK(arm, config)
+    q = HOME.copy()
+    for _ in range(200):
+        new = ik.solve(q, PoseTarget(np.array([2.0, 1.5, -0.5]))).q
+        assert np.all(np.abs(new - q) <= arm.velocity_limits * config.dt + 1e-4)
+        q = new
+        assert np.all(q >= arm.q_min + config.position_margin - 1e-4)
+        assert np.all(q <= arm.q_max - config.position_margin + 1e-4)
+
+
+def test_bad_inputs_raise(panda):
+    _, _, arm = panda
+    ik = DiffIK(arm)
+    with pytest.raises(InputError, match="target position"):
+        ik.solve(HOME, PoseTarget(np.array([0.5, np.nan, 0.2])))
+    with pytest.raises(InputError, match="quat"):
+        ik.solve(HOME, PoseTarget(np.array([0.5, 0.0, 0.2]), np.zeros(4)))
+    with pytest.raises(InputError, match="7 finite joint positions"):
+        ik.solve(np.zeros(5), PoseTarget(np.array([0.5, 0.0, 0.2])))

@@ -1,0 +1,222 @@
+"""The QP tracker: limits always hold, targets are reached, failures fall back safely."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from controllers import (
+    ConfigError,
+    InputError,
+    QPTracker,
+    TrackerConfig,
+    TrackingTarget,
+    UnknownNameError,
+    make_solver,
+)
+from controllers.problem import QPProblem
+from sims import scene
+from sims.robot import HOME, panda_arm
+
+DT = scene.PHYSICS_DT
+
+
+def simulate(model, data, arm, tracker, target, seconds):
+    """Run the tracker in closed loop; returns the commands."""
+    commands = []
+    for _ in range(round(seconds / DT)):
+        mujoco.mj_step1(model, data)
+        cmd = tracker.command(arm.read_state(data), target)
+        tracker.apply(cmd, data)
+        mujoco.mj_step2(model, data)
+        commands.append(cmd)
+    return commands
+
+
+def test_step_response_converges(panda):
+    model, data, arm = panda
+    tracker = QPTracker(arm)
+    goal = HOME + np.array([0.3, -0.2, 0.25, 0.3, -0.4, 0.3, -0.5])
+    commands = simulate(model, data, arm, tracker, TrackingTarget(goal, gripper=0.06), 1.5)
+    assert np.max(np.abs(data.qpos[:7] - goal)) < 1e-3  # [rad] within 1.5 s
+    assert np.max(np.abs(data.qvel[:7])) < 1e-2
+    assert abs(data.qpos[7:9].sum() - 0.06) < 2e-3  # the gripper opening
+    assert all(c.ok for c in commands)
+
+
+def test_moving_target_is_tracked_with_small_lag(panda):
+    model, data, arm = panda
+    tracker = QPTracker(arm)
+    errors = []
+    for k in range(1000):
+        t = k * DT
+        q = HOME + 0.2 * np.sin(2 * np.pi * 0.5 * t) * np.ones(7)
+        qd = 0.2 * 2 * np.pi * 0.5 * np.cos(2 * np.pi * 0.5 * t) * np.ones(7)
+        mujoco.mj_step1(model, data)
+        tracker.apply(tracker.command(arm.read_state(data), TrackingTarget(q, qd)), data)
+        mujoco.mj_step2(model, data)
+        if t > 0.5:
+            errors.append(np.max(np.abs(data.qpos[:7] - q)))
+    assert max(errors) < 0.01  # [rad]
+
+
+joint_fraction = st.lists(st.floats(0.02, 0.98), min_size=7, max_size=7)
+velocity_fraction = st.lists(st.floats(-1.0, 1.0), min_size=7, max_size=7)
+wild_target = st.lists(st.floats(-4.0, 4.0), min_size=7, max_size=7)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(joint_fraction, velocity_fraction, wild_target)
+def test_commands_never_leave_the_actuator_limits(panda, frac, vel, target):
+    model, data, arm = panda
+    data.qpos[:7] = arm.q_min + np.array(frac) * (arm.q_max - arm.q_min)
+    data.qvel[:7] = np.array(vel) * arm.velocity_limits
+    mujoco.mj_forward(model, data)
+    tracker = QPTracker(arm)
+    cmd = tracker.command(arm.read_state(data), TrackingTarget(np.array(target), gripper=0.1))
+    assert np.all(np.abs(cmd.torques) <= arm.tau_max + 1e-12)
+    assert abs(cmd.gripper_force) <= arm.gripper_force
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(joint_fraction, wild_target)
+def test_no_joint_passes_its_limit_in_simulation(panda_model, frac, target):
+    """MuJoCo's own joint-limit constraints (and contacts, since random postures can put the
+    arm through the table) are switched off: only the tracker's braking margin keeps the
+    joints in range, for any target, inside or outside the ranges."""
+    model = mujoco.MjModel.from_xml_string(scene.scene_xml("nolimits", ""))
+    arm = panda_arm(model)
+    model.jnt_limited[:7] = 0
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    data = mujoco.MjData(model)
+    margin = TrackerConfig().position_margin
+    data.qpos[:7] = arm.q_min + margin + np.array(frac) * (arm.q_max - arm.q_min - 2 * margin)
+    mujoco.mj_forward(model, data)
+    tracker = QPTracker(arm)
+    q_target = np.array(target)
+    worst = np.inf
+    for _ in range(round(0.6 / DT)):
+        mujoco.mj_step1(model, data)
+        tracker.apply(tracker.command(arm.read_state(data), TrackingTarget(q_target)), data)
+        mujoco.mj_step2(model, data)
+        q = data.qpos[:7]
+        worst = min(worst, float(np.min(np.minimum(q - arm.q_min, arm.q_max - q))))
+        assert np.all(np.abs(data.qvel[:7]) <= arm.velocity_limits * 1.01)
+    assert worst >= 0.0, f"a joint went {-worst:.4f} rad past its limit"
+
+
+def _osqp_rows(problem: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stacked problem in OSQP's form: rows [A; I], bounds [l, lb], [u, ub]."""
+    n = problem.n
+    return (
+        np.vstack([problem.A, np.eye(n)]),
+        np.concatenate([problem.lower, problem.lb]),
+        np.concatenate([problem.upper, problem.ub]),
+    )
+
+
+def test_fused_kernel_builds_the_same_problem_as_the_task_and_limit_objects(panda):
+    model, data, arm = panda
+    tracker = QPTracker(arm)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        data.qpos[:7] = rng.uniform(arm.q_min, arm.q_max)
+        data.qvel[:7] = rng.uniform(-1, 1, 7) * arm.velocity_limits
+        mujoco.mj_forward(model, data)
+        state = arm.read_state(data)
+        target = TrackingTarget(rng.uniform(arm.q_min, arm.q_max), rng.uniform(-1, 1, 7))
+        problem = tracker.build(state, target)
+        q, a_values, lo, up = tracker._fused.fill(state, tracker.reference_acceleration(state, target), DT)
+        A, l_ref, u_ref = _osqp_rows(problem)
+        cols, rows = np.nonzero(A.T != 0)
+        np.testing.assert_allclose(q, problem.q)
+        np.testing.assert_allclose(a_values[a_values != 0], A[rows, cols])
+        np.testing.assert_allclose(lo, l_ref)
+        np.testing.assert_allclose(up, u_ref)
+        np.testing.assert_allclose(np.diag(problem.P), tracker._fused.w * np.ones(7))
+
+
+@pytest.mark.parametrize("active", [False, True])
+def test_osqp_and_daqp_agree(panda, active):
+    """The same problems through OSQP (direct) and daqp (through qpsolvers) give the same
+    accelerations to 1e-4 relative to their size, with and without active constraints."""
+    model, data, arm = panda
+    osqp_tracker = QPTracker(arm, TrackerConfig(unconstrained_shortcut=False))
+    daqp_tracker = QPTracker(arm, TrackerConfig(solver="qp:daqp"))
+    rng = np.random.default_rng(4)
+    n_active = 0
+    for _ in range(30):
+        inset = 0.1 if active else 0.7  # far from the joint limits and at rest: nothing binds
+        data.qpos[:7] = rng.uniform(arm.q_min + inset, arm.q_max - inset)
+        data.qvel[:7] = rng.uniform(-0.5, 0.5, 7) * arm.velocity_limits if active else 0.0
+        mujoco.mj_forward(model, data)
+        state = arm.read_state(data)
+        step = 2.0 if active else 0.01
+        target = TrackingTarget(state.q + rng.uniform(-step, step, 7))
+        a = osqp_tracker.command(state, target)
+        b = daqp_tracker.command(state, target)
+        assert a.ok and b.ok
+        scale = max(1.0, float(np.max(np.abs(b.qdd))))
+        assert np.max(np.abs(a.qdd - b.qdd)) <= 1e-4 * scale
+        n_active += not np.allclose(b.qdd, osqp_tracker.reference_acceleration(state, target) / (1 + 1e-6))
+    assert (n_active > 20) if active else (n_active == 0)
+
+
+def test_unconstrained_shortcut_gives_the_qp_optimum(panda):
+    _model, data, arm = panda
+    fast = QPTracker(arm)
+    full = QPTracker(arm, TrackerConfig(unconstrained_shortcut=False))
+    state = arm.read_state(data)
+    target = TrackingTarget(HOME + 0.005)
+    a, b = fast.command(state, target), full.command(state, target)
+    assert a.status == "solved (unconstrained)" and b.status.startswith("solved")
+    np.testing.assert_allclose(a.torques, b.torques, atol=1e-4)
+
+
+def test_infeasible_problem_falls_back_safely(panda):
+    """A joint racing at 20× its velocity limit cannot be brought into range in one step
+    within the torque limits: the tracker falls back to damped gravity compensation."""
+    model, data, arm = panda
+    data.qvel[:7] = 20 * arm.velocity_limits
+    mujoco.mj_forward(model, data)
+    for config in (TrackerConfig(), TrackerConfig(solver="qp:daqp")):
+        tracker = QPTracker(arm, config)
+        cmd = tracker.command(arm.read_state(data), TrackingTarget(HOME))
+        assert not cmd.ok and cmd.status.startswith("fallback")
+        assert np.all(np.abs(cmd.torques) <= arm.tau_max)
+        state = arm.read_state(data)
+        expected = np.clip(state.bias - config.fallback_damping * state.qd, -arm.tau_max, arm.tau_max)
+        np.testing.assert_allclose(cmd.torques, expected)
+    # and the next feasible step is solved again
+    data.qvel[:] = 0
+    mujoco.mj_forward(model, data)
+    assert tracker.command(arm.read_state(data), TrackingTarget(HOME)).ok
+
+
+def test_bad_input_and_configuration_raise_typed_errors(panda):
+    model, data, arm = panda
+    tracker = QPTracker(arm)
+    state = arm.read_state(data)
+    with pytest.raises(InputError, match=r"shape \(6,\), expected \(7,\)"):
+        tracker.command(state, TrackingTarget(np.zeros(6)))
+    with pytest.raises(InputError, match="not finite"):
+        tracker.command(state, TrackingTarget(np.full(7, np.nan)))
+    bad = arm.read_state(data)
+    bad.qd[2] = np.inf
+    with pytest.raises(InputError, match=r"state\.qd"):
+        tracker.command(bad, TrackingTarget(HOME))
+    with pytest.raises(ConfigError, match="kp"):
+        QPTracker(arm, TrackerConfig(kp=-1.0))
+    with pytest.raises(ConfigError, match="dt"):
+        TrackerConfig(dt=0.0)
+    with pytest.raises(UnknownNameError, match="unknown joint 'elbow'"):
+        from controllers import Arm
+
+        Arm(model, ("joint1", "elbow"), ("act_joint1", "act_joint2"), np.ones(2))
+    with pytest.raises(UnknownNameError, match="expected 'osqp' or 'qp:<backend>'"):
+        make_solver("gurobi")
+    with pytest.raises(UnknownNameError, match="not installed"):
+        make_solver("qp:no_such_solver")
