@@ -211,7 +211,7 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         if self.render_mode != "rgb_array":
             return None
         if self._view is None:
-            self._view = Renderer(self.model, 256, self._camera)
+            self._view = Renderer(self.model, 256, scene.OVERVIEW)
         return self._view(self.data)
 
     def close(self) -> None:

@@ -20,7 +20,8 @@ ARM_ACTUATORS = tuple(f"act_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
 GRIPPER_ACTUATOR = "act_gripper"
 GRIP_SITE = "grip_site"
-CAMERA = "agentview"
+CAMERA = "agentview"  # the policy's camera
+OVERVIEW = "overview"  # a wider view for videos
 
 # Franka's published limits.
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
@@ -71,6 +72,7 @@ _TEMPLATE = """
     <light directional="true" pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
     <geom name="table" type="plane" size="1.2 1.2 0.05" material="table" contype="1" conaffinity="3"/>
     <camera name="{camera}" pos="1.2 0 0.75" xyaxes="0 1 0 -0.680 0 0.733" fovy="55"/>
+    <camera name="{overview}" pos="1.35 -0.9 1.0" xyaxes="0.555 0.832 0 -0.42 0.28 0.863" fovy="50"/>
     {robot}
     {objects}
   </worldbody>
@@ -113,6 +115,7 @@ def scene_xml(name: str, objects: str, image_size: int = 64) -> str:
         offwidth=size,
         offheight=size,
         camera=CAMERA,
+        overview=OVERVIEW,
         robot=_robot_body(),
         objects=objects,
         actuators=actuators,
