@@ -135,7 +135,8 @@ class Arm:
             ga = int(_ids(m, mujoco.mjtObj.mjOBJ_ACTUATOR, [self.gripper.actuator], "actuator")[0])
             self.gripper_actuator_idx = ga
             self.gripper_force = float(m.actuator_ctrlrange[ga, 1])
-            self._ones_g = np.ones(len(gj))
+            self._gripper_qpos = [int(i) for i in self.gripper_qpos_idx]
+            self._gripper_dofs = [int(i) for i in self.gripper_dof_idx]
         self._contiguous = bool(np.all(np.diff(self.dof_idx) == 1) and np.all(np.diff(self.qpos_idx) == 1))
         self._dofs = slice(int(self.dof_idx[0]), int(self.dof_idx[-1]) + 1)
         self._qpos = slice(int(self.qpos_idx[0]), int(self.qpos_idx[-1]) + 1)
@@ -159,8 +160,12 @@ class Arm:
             q, qd = data.qpos[self.qpos_idx], data.qvel[self.dof_idx]
         g = gv = 0.0
         if self.gripper is not None:
-            g = float(data.qpos[self.gripper_qpos_idx] @ self._ones_g)
-            gv = float(data.qvel[self.gripper_dof_idx] @ self._ones_g)
+            qpos, qvel = data.qpos, data.qvel
+            g = gv = 0.0
+            for i in self._gripper_qpos:
+                g += float(qpos[i])
+            for i in self._gripper_dofs:
+                gv += float(qvel[i])
         return ArmState(q=q, qd=qd, mass_matrix=mass, bias=b, gripper=g, gripper_vel=gv)
 
     def check_state(self, state: ArmState) -> None:

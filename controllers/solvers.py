@@ -155,7 +155,8 @@ class QpsolversSolver(Solver):
 
     # qpsolvers passes these through; its OSQP defaults are loose for joint-space control.
     DEFAULT_OPTIONS: ClassVar[dict[str, dict[str, Any]]] = {
-        "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True, "verbose": False},
+        # (OSQP's polishing prints from C when it finds no active set, so tolerances instead)
+        "osqp": {"eps_abs": 1e-7, "eps_rel": 1e-7, "verbose": False},
     }
 
     def __init__(self, backend: str, **options: Any) -> None:
