@@ -106,7 +106,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
     elif args.what == "sim":
         result = bench.bench_sim(args.task, seconds=args.seconds, progress=not args.quiet)
-        print(table([[result["task"], result["realtime_factor"], result["render_ms"]]], ["task", "RTF", "render ms"]))
+        row = [result["task"], result["realtime_factor"], result["realtime_factor_with_expert"], result["render_ms"]]
+        print(table([row], ["task", "RTF (env + tracker)", "RTF (with expert IK)", "render ms / 64×64 frame"]))
     else:
         tasks = [args.task] if args.task else list(TASK_CHOICES)
         result = bench.bench_experts(tasks, seeds=args.seeds, progress=not args.quiet)

@@ -174,19 +174,33 @@ def _bench_mink(env: PandaEnv, q_ref: np.ndarray, repeats: int) -> dict[str, flo
 
 
 def bench_sim(task: str = "push", seconds: float = 20.0, renders: int = 200, progress: bool = True) -> dict[str, Any]:
-    """Real-time factor of ``task`` with the expert and the tracker at 500 Hz, no rendering;
-    and the time of one 64×64 camera frame."""
+    """Real-time factor of ``task`` with the tracker at 500 Hz and no rendering, and the time
+    of one 64×64 camera frame.
+
+    ``realtime_factor`` replays recorded expert targets, so it measures the environment
+    (physics, tracker, observations) alone; ``realtime_factor_with_expert`` includes the
+    scripted expert's differential IK, as when collecting demonstrations."""
     env = TargetTracking(PandaEnv(task, image_size=0))
-    sim_time = wall = 0.0
+    sim_time = wall_expert = 0.0
+    recorded: list[tuple[int, np.ndarray]] = []
     seed = 0
-    bar = tqdm(total=round(seconds, 1), desc=f"bench sim {task}", disable=not progress, unit="sim s")
+    bar = tqdm(total=round(2 * seconds, 1), desc=f"bench sim {task}", disable=not progress, unit="sim s")
     while sim_time < seconds:
         start = time.perf_counter()
         result = rollout(env, seed)
-        wall += time.perf_counter() - start
+        wall_expert += time.perf_counter() - start
         sim_time += float(result.episode.timestamps[-1])
+        recorded.append((seed, result.episode.actions[:-1]))
         bar.update(round(float(result.episode.timestamps[-1]), 1))
         seed += 1
+    wall_replay = 0.0
+    for seed, actions in recorded:
+        env.reset(seed=seed)
+        start = time.perf_counter()
+        for action in actions:
+            env.step(action)
+        wall_replay += time.perf_counter() - start
+        bar.update(round(len(actions) / env.frame_rate, 1))
     bar.close()
     env.close()
     shown = PandaEnv(task, image_size=64)
@@ -201,9 +215,9 @@ def bench_sim(task: str = "push", seconds: float = 20.0, renders: int = 200, pro
     shown.close()
     return {
         "task": task,
-        "realtime_factor": sim_time / wall,
+        "realtime_factor": sim_time / wall_replay,
+        "realtime_factor_with_expert": sim_time / wall_expert,
         "sim_seconds": sim_time,
-        "wall_seconds": wall,
         "render_ms": float(np.median(render_times) * 1e3),
         "render_ms_p99": float(np.percentile(render_times, 99) * 1e3),
     }

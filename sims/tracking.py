@@ -61,6 +61,7 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
         self.metadata = {**base.metadata, "render_fps": self.frame_rate}
         self.stats = FrameStats()
         self._q_lo, self._q_hi = arm.q_min - VIOLATION_TOL, arm.q_max + VIOLATION_TOL
+        self._visited = np.empty((self.substeps + 1, arm.n))
 
     def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         self.tracker.reset()
@@ -80,11 +81,12 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
             fault, target = f"bad target: {err}", None
         statuses: Counter[str] = Counter()
         solve_us: list[float] = []
-        violations = 0
         ctrl = np.zeros(8)
-        for _ in range(self.substeps):
+        visited = self._visited  # joint positions at each control instant of this frame
+        for k in range(self.substeps):
             base.begin_control_step()
             state = arm.read_state(base.data)
+            visited[k] = state.q
             if target is None:
                 cmd = tracker.fallback(state, fault or "no target")
             else:
@@ -98,9 +100,12 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
             ctrl[:7] = cmd.torques
             ctrl[7] = cmd.gripper_force
             base.end_control_step(ctrl)
-            q = base.data.qpos[arm.qpos_idx]
-            violations += bool((np.maximum(self._q_lo - q, q - self._q_hi) > 0.0).any())
         obs = base.observe()
+        # Row 0 is the state the frame started from (counted by the frame before); the
+        # others follow each control step, the last one being this observation.
+        visited[-1] = obs["joint_states"]
+        outside = np.maximum(self._q_lo - visited[1:], visited[1:] - self._q_hi).max(axis=1) > 0.0
+        violations = int(np.count_nonzero(outside))
         reward, terminated, truncated, info = base.evaluate()
         info.update(
             qp_status=dict(statuses),

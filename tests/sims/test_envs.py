@@ -104,3 +104,17 @@ def test_tracking_wrapper_never_raises_on_a_bad_target_and_reports_the_fault():
     assert info["fault"] is None
     assert isinstance(env, TargetTracking)
     env.close()
+
+
+def test_limit_violations_are_counted():
+    """With MuJoCo's joint limits off and the arm started past a limit, the wrapper counts it."""
+    env = make_env("reach", image_size=0)
+    obs, _ = env.reset(seed=0)
+    base = env.base
+    base.model.jnt_limited[:7] = 0
+    base.data.qpos[3] = base.arm.q_max[3] + 0.2  # joint 4 well past its upper limit
+    mujoco.mj_forward(base.model, base.data)
+    target = np.concatenate([obs["joint_states"], [0.04]])
+    _, _, _, _, info = env.step(target)
+    assert info["limit_violations"] > 0
+    env.close()
