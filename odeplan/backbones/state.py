@@ -1,0 +1,69 @@
+"""The low-dimensional state as feature tokens: s = (x − mean) / std, one token (N = 1).
+
+Fitted once on the demonstrations (mean and std per dimension over every frame);
+its decoder is the inverse map. Fixed, not learned: the PT-Flow targets ṡ are
+computed in this space.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from odeplan.exceptions import UsageError
+
+DEFAULT_KEYS = ("joint_states", "gripper_states", "ee_pos", "object_state")
+
+
+class StateBackbone:
+    """Concatenates observation keys and normalises them; tokens (B, 1, C)."""
+
+    def __init__(self, keys: Sequence[str], mean: np.ndarray, std: np.ndarray) -> None:
+        self.keys = tuple(keys)
+        self.mean = np.asarray(mean, dtype=np.float32)
+        self.std = np.asarray(std, dtype=np.float32)
+        if self.mean.shape != self.std.shape or self.mean.ndim != 1:
+            raise UsageError(f"mean and std must be matching vectors, got {self.mean.shape} and {self.std.shape}")
+        if np.any(self.std <= 0):
+            raise UsageError("std must be positive")
+
+    @property
+    def tokens(self) -> tuple[int, int]:
+        """(N, C) of the feature tokens."""
+        return 1, int(self.mean.shape[0])
+
+    @staticmethod
+    def fit(observations: Sequence[Mapping[str, np.ndarray]], keys: Sequence[str] = DEFAULT_KEYS) -> StateBackbone:
+        """Per-dimension mean and std over all frames of all episodes (std floored at 1e-3)."""
+        flat = np.concatenate([StateBackbone._concat(obs, keys) for obs in observations], axis=0)
+        return StateBackbone(keys, flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-3))
+
+    @staticmethod
+    def _concat(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise UsageError(f"observation keys {missing} missing; available: {sorted(obs)}")
+        first = np.asarray(obs[keys[0]])
+        lead = first.shape[:-1] if first.ndim > 1 else ()
+        parts = [np.asarray(obs[k], dtype=np.float32).reshape(*lead, -1) for k in keys]
+        return np.concatenate(parts, axis=-1)
+
+    def encode(self, obs: Mapping[str, np.ndarray]) -> torch.Tensor:
+        """Observation arrays with leading dims (...) → tokens (..., 1, C)."""
+        x = self._concat(obs, self.keys)
+        if x.shape[-1] != self.mean.shape[0]:
+            raise UsageError(f"state has {x.shape[-1]} dimensions, the backbone was fitted on {self.mean.shape[0]}")
+        return torch.from_numpy((x - self.mean) / self.std).unsqueeze(-2)
+
+    def decode(self, tokens: torch.Tensor) -> np.ndarray:
+        """Tokens (..., 1, C) → the state vector in physical units (..., C)."""
+        return tokens.squeeze(-2).detach().cpu().numpy() * self.std + self.mean
+
+    def state_dict(self) -> dict[str, object]:
+        return {"keys": list(self.keys), "mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @staticmethod
+    def from_state_dict(d: Mapping[str, object]) -> StateBackbone:
+        return StateBackbone(d["keys"], np.asarray(d["mean"]), np.asarray(d["std"]))  # type: ignore[arg-type]

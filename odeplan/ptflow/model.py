@@ -1,0 +1,202 @@
+"""The PT-Flow networks: dynamics encoder f_dyn, decoder g_dyn and velocity field v_θ.
+
+Shapes: feature tokens s (B, N, C); latent z (B, K, D) with K query tokens; the
+goal condition c (B, K, D) (the goal encoded like a state); τ (B,) normalised time.
+
+- ``f_dyn(s_t; s_0)``: K learnable queries cross-attend to the tokens of s_t and s_0
+  (projected to D, with a learned embedding saying which frame each token is from
+  and where in the frame it sits); the result is normalised by a LayerNorm without
+  affine parameters, so z has zero mean and unit variance over D whatever f_dyn's
+  weights do. That bounds the scale of z, and with it the first-order target ż.
+- ``g_dyn(z; s_0)``: the tokens of s_0 are the queries and attend to z; a head maps them
+  to a change of the features, added to s_0 (static content passes straight through).
+- ``v_θ(z_t, τ; z_0, c)``: a 3-layer MLP over the concatenation [z_t, z_0, c] with τ
+  entering every hidden layer by FiLM (a scale and a shift computed from τ).
+
+Attention is written with plain tensor operations so that ``torch.func.jvp`` and
+double backward go through it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from odeplan.exceptions import UsageError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """tokens (N, C) of the features; latent_tokens K and latent_dim D of z; heads and
+    depth of the attention blocks; velocity_hidden of v_θ; decoupled: condition f_dyn and
+    g_dyn on s_0 (False is the paper's ablation: f_dyn(s_t), g_dyn(z))."""
+
+    tokens: tuple[int, int]
+    latent_tokens: int = 1
+    latent_dim: int = 64
+    heads: int = 4
+    depth: int = 2
+    velocity_hidden: int = 256
+    decoupled: bool = True
+
+    def __post_init__(self) -> None:
+        n, c = self.tokens
+        if n < 1 or c < 1:
+            raise UsageError(f"tokens must be (N ≥ 1, C ≥ 1), got {self.tokens}")
+        for name in ("latent_tokens", "latent_dim", "heads", "depth", "velocity_hidden"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if self.latent_dim % self.heads:
+            raise UsageError(f"latent_dim {self.latent_dim} must be divisible by heads {self.heads}")
+
+
+class CrossAttentionBlock(nn.Module):
+    """queries ← queries + attn(LN(queries), context); then + MLP(LN(·))."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, queries: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        b, nq, d = queries.shape
+        h = self.heads
+        q = self.q(self.norm_q(queries)).view(b, nq, h, d // h).transpose(1, 2)
+        k, v = self.kv(self.norm_kv(context)).view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        weights = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d // h), dim=-1)
+        attended = (weights @ v).transpose(1, 2).reshape(b, nq, d)
+        x = queries + self.out(attended)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+class DynamicsEncoder(nn.Module):
+    """f_dyn(s_t; s_0) → z (B, K, D)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        n, c = config.tokens
+        d, k = config.latent_dim, config.latent_tokens
+        self.decoupled = config.decoupled
+        self.embed = nn.Linear(c, d)
+        self.position = nn.Parameter(torch.zeros(1, n, d))
+        self.frame = nn.Parameter(torch.zeros(2, 1, d))  # which frame a token comes from: s_t, s_0
+        self.queries = nn.Parameter(torch.randn(1, k, d) * 0.02)
+        self.blocks = nn.ModuleList(CrossAttentionBlock(d, config.heads) for _ in range(config.depth))
+        self.norm = nn.LayerNorm(d, elementwise_affine=False)
+
+    def forward(self, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        context = self.embed(s_t) + self.position + self.frame[0]
+        if self.decoupled:
+            context = torch.cat([context, self.embed(s_0) + self.position + self.frame[1]], dim=1)
+        z = self.queries.expand(s_t.shape[0], -1, -1)
+        for block in self.blocks:
+            z = block(z, context)
+        return self.norm(z)
+
+
+class DynamicsDecoder(nn.Module):
+    """g_dyn(z; s_0) → ŝ (B, N, C); without decoupling the queries are learned, not s_0."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        n, c = config.tokens
+        d = config.latent_dim
+        self.decoupled = config.decoupled
+        self.embed = nn.Linear(c, d)
+        self.position = nn.Parameter(torch.randn(1, n, d) * 0.02)
+        self.latent_position = nn.Parameter(torch.zeros(1, config.latent_tokens, d))
+        self.blocks = nn.ModuleList(CrossAttentionBlock(d, config.heads) for _ in range(config.depth))
+        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, c))
+
+    def forward(self, z: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        b = z.shape[0]
+        context = z + self.latent_position
+        x = self.embed(s_0) + self.position if self.decoupled else self.position.expand(b, -1, -1)
+        for block in self.blocks:
+            x = block(x, context)
+        delta = self.head(x)
+        return s_0 + delta if self.decoupled else delta
+
+
+class FiLM(nn.Module):
+    """x · (1 + γ(τ)) + β(τ) from a sinusoidal embedding of τ."""
+
+    def __init__(self, width: int, frequencies: int = 16) -> None:
+        super().__init__()
+        self.register_buffer("freqs", torch.exp(torch.linspace(0.0, math.log(100.0), frequencies)) * math.pi)
+        last = nn.Linear(width, 2 * width)
+        nn.init.zeros_(last.weight)  # starts as the identity: no modulation
+        nn.init.zeros_(last.bias)
+        self.net = nn.Sequential(nn.Linear(2 * frequencies, width), nn.SiLU(), last)
+
+    def forward(self, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        freqs: torch.Tensor = self.freqs  # type: ignore[assignment]
+        angles = tau[:, None] * freqs
+        gamma, beta = self.net(torch.cat([angles.sin(), angles.cos()], dim=-1)).chunk(2, dim=-1)
+        return x * (1 + gamma) + beta
+
+
+class VelocityField(nn.Module):
+    """v_θ(z_t, τ; z_0, c) → dz/dτ (B, K, D): 3 linear layers, FiLM on τ after the first two."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        flat = config.latent_tokens * config.latent_dim
+        w = config.velocity_hidden
+        self.shape = (config.latent_tokens, config.latent_dim)
+        self.fc1, self.film1 = nn.Linear(3 * flat, w), FiLM(w)
+        self.fc2, self.film2 = nn.Linear(w, w), FiLM(w)
+        self.fc3 = nn.Linear(w, flat)
+        self.act = nn.SiLU()
+
+    def forward(self, z_t: torch.Tensor, tau: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        b = z_t.shape[0]
+        x = torch.cat([z_t.reshape(b, -1), z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1)
+        x = self.act(self.film1(self.fc1(x), tau))
+        x = self.act(self.film2(self.fc2(x), tau))
+        return self.fc3(x).view(b, *self.shape)
+
+
+class PTFlow(nn.Module):
+    """The three networks together, with the small pure methods the planner composes."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = DynamicsEncoder(config)
+        self.decoder = DynamicsDecoder(config)
+        self.velocity = VelocityField(config)
+
+    def check_tokens(self, s: torch.Tensor, name: str = "s") -> None:
+        n, c = self.config.tokens
+        if s.ndim != 3 or tuple(s.shape[1:]) != (n, c):
+            raise UsageError(f"{name} must be feature tokens (B, {n}, {c}), got shape {tuple(s.shape)}")
+        if not torch.isfinite(s).all():
+            raise UsageError(f"{name} holds NaN or inf")
+
+    def encode(self, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        """z = f_dyn(s_t; s_0): (B, K, D)."""
+        return self.encoder(s_t, s_0)
+
+    def decode(self, z: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        """ŝ = g_dyn(z; s_0): (B, N, C)."""
+        return self.decoder(z, s_0)
+
+    def field(self, z_0: torch.Tensor, c: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """v(z, τ) for the ODE solvers, with z_0 and c fixed; z flat (B, K·D)."""
+        shape = z_0.shape
+
+        def v(z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            return self.velocity(z.view(shape), tau, z_0, c).reshape(shape[0], -1)
+
+        return v

@@ -1,0 +1,99 @@
+"""Training targets of PT-Flow: sampled (s_0, s_t, ṡ_t, τ) from episodes of feature tokens.
+
+- Normalised time τ = (time of s_t − time of s_0) / horizon, horizon ≈ the planning
+  length (2.5 s = 50 frames at 20 Hz by default); s_0 may be any frame.
+- ṡ from the 5-point Savitzky–Golay derivative filter w = [−2, −1, 0, 1, 2] / 10 per
+  frame (ends padded by repeating the first and last frames), divided by the τ-length
+  of a frame to give dṡ/dτ. The filter assumes uniformly spaced frames; τ itself comes
+  from the timestamps, so a file sampled at another rate (say every third frame) is
+  placed correctly in time.
+- Past the last frame the state is held at the last frame and the target velocity is
+  zero: the system is stationary once the goal is reached.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from odeplan.exceptions import UsageError
+
+SG5 = np.array([-2.0, -1.0, 0.0, 1.0, 2.0]) / 10.0
+
+
+def sg_derivative(states: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """d s / d frame at integer frame indices (M,) of states (T, ...): (M, ...).
+
+    Indices past the last frame give zero (the stationary extension)."""
+    t = states.shape[0]
+    index = np.asarray(index)
+    window = np.clip(index[:, None] + np.arange(-2, 3)[None, :], 0, t - 1)  # (M, 5)
+    d = np.tensordot(SG5, states[window].swapaxes(0, 1), axes=(0, 0))  # (M, ...)
+    d[index > t - 1] = 0.0
+    return d
+
+
+@dataclass
+class Sample:
+    """A batch of training samples, tensors with batch B first: s_0, s_t, goal (B, N, C),
+    s_dot (B, N, C) = dṡ/dτ, tau (B,)."""
+
+    s_0: torch.Tensor
+    s_t: torch.Tensor
+    s_dot: torch.Tensor
+    goal: torch.Tensor
+    tau: torch.Tensor
+
+
+class TargetSampler:
+    """Draws PT-Flow samples from episodes of feature tokens (each (T, N, C), float32).
+
+    Per episode and batch it draws ``windows`` anchors s_0 uniformly over the frames and
+    offsets uniformly over [0, tau_max] of normalised time; the goal is the episode's last
+    frame (its condition c, reached at the end)."""
+
+    def __init__(
+        self,
+        episodes: list[np.ndarray],
+        timestamps: list[np.ndarray],
+        horizon_s: float = 2.5,
+        tau_max: float = 1.0,
+        windows: int = 4,
+    ) -> None:
+        if not episodes:
+            raise UsageError("no episodes to sample from")
+        if len(episodes) != len(timestamps):
+            raise UsageError(f"{len(episodes)} episodes but {len(timestamps)} timestamp arrays")
+        if horizon_s <= 0 or tau_max <= 0 or windows < 1:
+            raise UsageError(
+                f"horizon_s, tau_max must be positive and windows ≥ 1, got {horizon_s}, {tau_max}, {windows}"
+            )
+        self.episodes = [np.asarray(e, dtype=np.float32) for e in episodes]
+        self.taus = []
+        self.frame_tau = []
+        for e, ts in zip(self.episodes, timestamps, strict=True):
+            ts = np.asarray(ts, dtype=np.float64)
+            if ts.shape != (e.shape[0],):
+                raise UsageError(f"timestamps {ts.shape} do not match an episode of {e.shape[0]} frames")
+            self.taus.append((ts - ts[0]) / horizon_s)
+            self.frame_tau.append(float(np.median(np.diff(ts))) / horizon_s if len(ts) > 1 else 1.0)
+        self.horizon_s, self.tau_max, self.windows = horizon_s, tau_max, windows
+
+    def sample(self, rng: np.random.Generator, episodes: int) -> Sample:
+        """``episodes`` episodes drawn with replacement, ``windows`` samples each."""
+        s0, st, sd, goal, tau = [], [], [], [], []
+        for e in rng.integers(0, len(self.episodes), episodes):
+            states, taus, dtau = self.episodes[e], self.taus[e], self.frame_tau[e]
+            t = states.shape[0]
+            i0 = rng.integers(0, t, self.windows)
+            k = rng.integers(0, max(1, round(self.tau_max / dtau)) + 1, self.windows)  # offset [frames]
+            i = i0 + k
+            held = np.minimum(i, t - 1)  # past the last frame the state is held there
+            s0.append(states[i0])
+            st.append(states[held])
+            sd.append(sg_derivative(states, i) / dtau)
+            goal.append(np.repeat(states[-1:], self.windows, axis=0))
+            tau.append(taus[held] - taus[i0] + (i - held) * dtau)
+        return Sample(*(torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (s0, st, sd, goal, tau)))

@@ -1,0 +1,116 @@
+"""PT-Flow targets, networks and loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from odeplan import UsageError
+from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler, latent_velocity, ptflow_loss
+from odeplan.ptflow.targets import sg_derivative
+
+torch.manual_seed(0)
+
+
+def small_model(tokens=(3, 5), **kw) -> PTFlow:
+    return PTFlow(ModelConfig(tokens=tokens, latent_dim=16, heads=2, depth=1, velocity_hidden=32, **kw))
+
+
+def test_savitzky_golay_is_exact_on_linear_and_quadratic_signals():
+    t = np.arange(20.0)
+    for a, b, c in ((1.0, 0.5, 0.0), (-2.0, 0.3, 0.07)):
+        s = (a + b * t + c * t**2)[:, None]
+        idx = np.arange(2, 18)
+        np.testing.assert_allclose(sg_derivative(s, idx)[:, 0], b + 2 * c * t[idx], atol=1e-12)
+
+
+def test_stationary_extension_holds_the_state_and_zeroes_the_target():
+    states = np.zeros((10, 1, 1), dtype=np.float32)
+    states[:, 0, 0] = np.arange(10)  # feature = frame index: ṡ = 1 per frame
+    assert np.all(sg_derivative(states, np.array([10, 11, 40])) == 0)
+    sampler = TargetSampler([states], [np.arange(10) * 0.05], horizon_s=0.5, tau_max=3.0, windows=400)
+    batch = sampler.sample(np.random.default_rng(0), 1)
+    i0 = batch.s_0[:, 0, 0].round().long()
+    i = i0 + (batch.tau / 0.1).round().long()  # a frame is 0.05 s / 0.5 s = 0.1 τ long
+    past = i > 9
+    assert past.any() and (~past).any()
+    assert torch.all(batch.s_t[past, 0, 0] == 9) and torch.all(batch.s_dot[past] == 0)
+    interior = (i >= 2) & (i <= 7)
+    assert torch.allclose(batch.s_t[~past, 0, 0], i[~past].float())
+    assert torch.allclose(batch.s_dot[interior], torch.full_like(batch.s_dot[interior], 10.0))  # 1 / 0.1 τ
+
+
+def test_tau_comes_from_the_timestamps():
+    states = np.zeros((30, 1, 2), dtype=np.float32)
+    states[:, 0, 0] = np.arange(30)
+    every_third = TargetSampler([states[::3]], [np.arange(0, 30, 3) * 0.05], horizon_s=2.5, windows=50)
+    batch = every_third.sample(np.random.default_rng(1), 2)
+    inside = batch.s_t[:, 0, 0] < 27
+    frame_gap = batch.s_t[:, 0, 0] - batch.s_0[:, 0, 0]  # in original frames
+    assert torch.allclose(batch.tau[inside], frame_gap[inside] * 0.05 / 2.5, atol=1e-6)
+
+
+def test_jvp_target_equals_the_derivative_of_the_encoder_along_the_data_path():
+    model = small_model().double()
+    s0 = torch.randn(2, 3, 5, dtype=torch.float64)
+    a, b = torch.randn(2, 3, 5, dtype=torch.float64), torch.randn(2, 3, 5, dtype=torch.float64)
+
+    def path(t: float) -> torch.Tensor:  # a smooth trajectory of features
+        return s0 + a * np.sin(t) + b * t**2
+
+    t, dt = 0.7, 1e-5
+    s_dot = a * np.cos(t) + 2 * b * t
+    fd = (model.encode(path(t + dt), s0) - model.encode(path(t - dt), s0)) / (2 * dt)
+    for mode in ("autograd", "finite_difference"):
+        _, z_dot = latent_velocity(model, path(t), s_dot, s0, LossConfig(jvp=mode, fd_step=1e-6))
+        torch.testing.assert_close(z_dot, fd, atol=1e-6, rtol=1e-5)
+
+
+def batch_for(model: PTFlow, b: int = 4) -> Sample:
+    n, c = model.config.tokens
+    return Sample(torch.randn(b, n, c), torch.randn(b, n, c), torch.randn(b, n, c), torch.randn(b, n, c), torch.rand(b))
+
+
+@pytest.mark.parametrize("jvp", ["autograd", "finite_difference"])
+def test_stop_gradient_blocks_the_gradient_of_the_target(jvp):
+    """With v_θ's output fixed at zero, the velocity loss reaches the encoder only through the
+    target: stop-gradient must leave the encoder without gradient, and without it there is one."""
+    model = small_model()
+    torch.nn.init.zeros_(model.velocity.fc3.weight)
+    torch.nn.init.zeros_(model.velocity.fc3.bias)
+    batch = batch_for(model)
+    grads = {}
+    for stop in (True, False):
+        model.zero_grad()
+        loss, _ = ptflow_loss(model, batch, LossConfig(rec_weight=0.0, stop_gradient=stop, jvp=jvp))
+        loss.backward()
+        grads[stop] = sum(float(p.grad.abs().sum()) for p in model.encoder.parameters() if p.grad is not None)
+    assert grads[True] == 0.0
+    assert grads[False] > 0.0
+
+
+def test_latent_is_normalised_and_shapes_hold():
+    model = small_model(latent_tokens=2)
+    batch = batch_for(model, 5)
+    z = model.encode(batch.s_t, batch.s_0)
+    assert z.shape == (5, 2, 16) and z.dtype == torch.float32
+    torch.testing.assert_close(z.mean(-1), torch.zeros(5, 2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(z.var(-1, unbiased=False), torch.ones(5, 2), atol=1e-3, rtol=0)
+    assert model.decode(z, batch.s_0).shape == (5, 3, 5)
+    assert model.velocity(z, batch.tau, z, z).shape == (5, 2, 16)
+
+
+def test_bad_inputs_raise_typed_errors():
+    model = small_model()
+    batch = batch_for(model)
+    with pytest.raises(UsageError, match=r"s_t must be feature tokens \(B, 3, 5\), got shape \(4, 3, 4\)"):
+        ptflow_loss(model, Sample(batch.s_0, batch.s_t[..., :4], batch.s_dot, batch.goal, batch.tau), LossConfig())
+    bad = batch.s_0.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(UsageError, match="s_0 holds NaN"):
+        ptflow_loss(model, Sample(bad, batch.s_t, batch.s_dot, batch.goal, batch.tau), LossConfig())
+    with pytest.raises(UsageError, match="jvp must be one of"):
+        LossConfig(jvp="reverse")
+    with pytest.raises(UsageError, match="divisible by heads"):
+        ModelConfig(tokens=(1, 4), latent_dim=10, heads=4)
