@@ -117,6 +117,51 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+SIZES = {
+    # latent_dim, depth, velocity_hidden, steps, batch_episodes, warmup
+    "ci": (32, 1, 128, 600, 16, 60),
+    "default": (64, 2, 256, 6000, 16, 500),
+}
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from odeplan.evaluate import prediction_errors, reconstruction_error
+    from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
+    from odeplan.train import TrainConfig, Trainer, state_episodes
+    from odeplan.world import ODEWorld
+
+    if args.obs != "state":
+        raise UsageError(f"--obs {args.obs!r} is not available yet; expected 'state'")
+    latent, depth, hidden, steps, batch, warmup = SIZES[args.size]
+    steps = args.steps or steps
+    backbone, episodes, stamps = state_episodes(args.data)
+    held_out = max(1, len(episodes) // 10)
+    train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
+    train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
+    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=args.seed)
+    trainer = Trainer(
+        ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
+        LossConfig(jvp=args.jvp, stop_gradient=not args.no_stop_gradient),
+        config,
+        backbone,
+        TargetSampler(train_eps, train_ts, horizon_s=config.horizon_s, windows=config.windows),
+        Path(args.out),
+    )
+    if args.resume:
+        trainer.resume(Path(args.out) / "checkpoint")
+    trainer.run(progress=not args.quiet)
+    world = ODEWorld.load(Path(args.out) / "checkpoint")
+    result = prediction_errors(world, test_eps, test_ts)
+    result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
+    result["held_out_episodes"] = float(len(test_eps))
+    rows = [[k, v] for k, v in sorted(result.items())]
+    print(table(rows, ["held-out metric (normalised state MSE)", "value"]))
+    write_json(args.json or str(Path(args.out) / "eval.json"), {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 
@@ -151,6 +196,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("train", help="train ODEWorld (PT-Flow) on demonstrations")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations")
+    p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv, eval.json")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--size", choices=tuple(SIZES), default="default")
+    p.add_argument("--steps", type=_positive_int, default=None, help="override the size's step count")
+    p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
+    p.add_argument("--no-stop-gradient", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
     p.add_argument("--task", choices=TASK_CHOICES, default="push")

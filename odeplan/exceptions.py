@@ -9,3 +9,7 @@ class OdeplanError(Exception):
 
 class UsageError(OdeplanError, ValueError):
     """A command-line or API argument outside its valid range or choices."""
+
+
+class EpisodeFileError(OdeplanError, ValueError):
+    """A demonstration file that is missing a key or holds a malformed one."""

@@ -18,5 +18,8 @@ class InvalidActionError(SimError, ValueError):
     """An action of the wrong shape or with non-finite values."""
 
 
-class EpisodeFileError(SimError, ValueError):
-    """A demonstration file that is missing a key or holds a malformed one."""
+# Demonstration files are the shared format of both packages; their error lives with
+# the reader in odeplan and is re-exported here.
+from odeplan.exceptions import EpisodeFileError  # noqa: E402
+
+__all__ = ["EpisodeFileError", "InvalidActionError", "SimError", "UnknownTaskError"]

@@ -1,0 +1,238 @@
+"""Training ODEWorld with PT-Flow (``odeplan train``).
+
+AdamW; the dynamics encoder/decoder follow a linear warm-up then cosine decay; the
+velocity field has its own schedule (the same warm-up, constant, then cosine decay
+from ``velocity_decay_start`` of training); gradients are clipped. A checkpoint is
+written every ``checkpoint_every`` steps and at the end, and training resumes from
+one exactly (weights, optimiser moments, schedules and random state). Every loss
+term goes to ``log.csv``.
+
+Multi-process training goes through PyTorch's own engine: started by ``torchrun``,
+each process draws its own samples and DDP averages the gradients (gloo on CPUs,
+nccl on GPUs); only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from odeplan import checkpoint
+from odeplan.backbones.state import StateBackbone
+from odeplan.exceptions import UsageError
+from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler, ptflow_loss
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """steps; batch_episodes × windows samples per step; lr, weight_decay of AdamW;
+    warmup steps; velocity_decay_start (share of training); clip (gradient norm);
+    horizon_s [s] and tau_max of the targets; seed; log and checkpoint periods."""
+
+    steps: int = 20000
+    batch_episodes: int = 16
+    windows: int = 4
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    warmup: int = 2000
+    velocity_decay_start: float = 0.8
+    clip: float = 1.0
+    horizon_s: float = 2.5
+    tau_max: float = 1.0
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_episodes < 1 or self.windows < 1:
+            raise UsageError("steps, batch_episodes and windows must be ≥ 1")
+        if not 0 <= self.warmup < self.steps:
+            raise UsageError(f"warmup must be in [0, steps={self.steps}), got {self.warmup}")
+        if not 0 < self.velocity_decay_start <= 1:
+            raise UsageError(f"velocity_decay_start must be in (0, 1], got {self.velocity_decay_start}")
+        if self.lr <= 0 or self.clip <= 0:
+            raise UsageError("lr and clip must be positive")
+
+
+def schedules(config: TrainConfig) -> tuple[Any, Any]:
+    """Learning-rate multipliers by step: (encoder/decoder, velocity field)."""
+
+    def warm(step: int) -> float:
+        return (step + 1) / config.warmup if step < config.warmup else 1.0
+
+    def cosine(step: int, start: int) -> float:
+        span = max(1, config.steps - start)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, max(0, step - start) / span)))
+
+    decay_at = max(config.warmup, int(config.velocity_decay_start * config.steps))
+
+    def world(step: int) -> float:
+        return warm(step) * cosine(step, config.warmup) if step >= config.warmup else warm(step)
+
+    def velocity(step: int) -> float:
+        return warm(step) * (cosine(step, decay_at) if step >= decay_at else 1.0)
+
+    return world, velocity
+
+
+class LossModule(nn.Module):
+    """The loss as a module's forward, so that DDP sees every parameter's gradient."""
+
+    def __init__(self, model: PTFlow, config: LossConfig) -> None:
+        super().__init__()
+        self.model, self.config = model, config
+
+    def forward(self, batch: Sample) -> tuple[torch.Tensor, dict[str, float]]:
+        return ptflow_loss(self.model, batch, self.config)
+
+
+@dataclass
+class Trainer:
+    """Holds the model, optimiser and sampler; ``run`` trains to ``config.steps``."""
+
+    model_config: ModelConfig
+    loss_config: LossConfig
+    config: TrainConfig
+    backbone: StateBackbone
+    sampler: TargetSampler
+    out: Path
+    step: int = 0
+
+    def __post_init__(self) -> None:
+        self.rank, self.world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+        torch.manual_seed(self.config.seed)  # the same initial weights on every rank
+        self.rng = np.random.default_rng([self.config.seed, self.rank])  # its own samples per rank
+        self.model = PTFlow(self.model_config)
+        world = [*self.model.encoder.parameters(), *self.model.decoder.parameters()]
+        self.optimizer = torch.optim.AdamW(
+            [{"params": world}, {"params": list(self.model.velocity.parameters())}],
+            lr=self.config.lr,
+            weight_decay=self.config.weight_decay,
+        )
+        self.lambdas = schedules(self.config)
+        self.loss_module: nn.Module = LossModule(self.model, self.loss_config)
+        if self.world_size > 1:
+            import torch.distributed as dist
+            from torch.nn.parallel import DistributedDataParallel
+
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+            self.loss_module = DistributedDataParallel(self.loss_module)
+
+    # --- checkpoints --------------------------------------------------------------
+    def config_dict(self) -> dict[str, Any]:
+        return {
+            "model": {**dataclasses.asdict(self.model_config), "tokens": list(self.model_config.tokens)},
+            "loss": dataclasses.asdict(self.loss_config),
+            "train": dataclasses.asdict(self.config),
+            "backbone": {"kind": "state", **self.backbone.state_dict()},
+            "step": self.step,
+        }
+
+    def save(self, directory: Path | None = None) -> Path:
+        tensors, groups = checkpoint.flatten_optimizer(self.optimizer)
+        tensors["rng.torch"] = torch.get_rng_state()
+        config = {**self.config_dict(), "optimizer_groups": groups, "numpy_rng": _rng_state(self.rng)}
+        return checkpoint.save(directory or self.out / "checkpoint", config, self.model.state_dict(), tensors)
+
+    def resume(self, directory: Path) -> None:
+        config, weights, state = checkpoint.load(directory, train_state=True)
+        self.model.load_state_dict(weights)
+        checkpoint.restore_optimizer(self.optimizer, state, config["optimizer_groups"])
+        torch.set_rng_state(state["rng.torch"])
+        self.rng.bit_generator.state = config["numpy_rng"]
+        self.step = int(config["step"])
+
+    # --- training -----------------------------------------------------------------
+    def set_lr(self) -> tuple[float, float]:
+        lrs = tuple(self.config.lr * f(self.step) for f in self.lambdas)
+        for group, lr in zip(self.optimizer.param_groups, lrs, strict=True):
+            group["lr"] = lr
+        return lrs[0], lrs[1]
+
+    def train_step(self) -> dict[str, float]:
+        lr_world, lr_velocity = self.set_lr()
+        batch = self.sampler.sample(self.rng, self.config.batch_episodes)
+        loss, terms = self.loss_module(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), self.config.clip))
+        self.optimizer.step()
+        self.step += 1
+        return {**terms, "grad_norm": grad_norm, "lr_world": lr_world, "lr_velocity": lr_velocity}
+
+    def run(self, progress: bool = True) -> dict[str, float]:
+        writer = self.rank == 0
+        log_path = self.out / "log.csv"
+        fields = [
+            "step",
+            "loss",
+            "rec",
+            "velocity",
+            "zdot_over_zvar",
+            "grad_norm",
+            "lr_world",
+            "lr_velocity",
+            "seconds",
+        ]
+        if writer:
+            self.out.mkdir(parents=True, exist_ok=True)
+            new = not log_path.exists()
+            log_file = log_path.open("a", newline="")
+            log = csv.DictWriter(log_file, fieldnames=fields)
+            if new:
+                log.writeheader()
+        start = time.perf_counter()
+        terms: dict[str, float] = {}
+        bar = tqdm(total=self.config.steps, initial=self.step, desc="train", disable=not (progress and writer))
+        try:
+            while self.step < self.config.steps:
+                terms = self.train_step()
+                bar.update(1)
+                if self.step % self.config.log_every == 0 or self.step == self.config.steps:
+                    bar.set_postfix(rec=f"{terms['rec']:.4f}", vel=f"{terms['velocity']:.4f}")
+                    if writer:
+                        row = {k: terms[k] for k in fields if k in terms}
+                        log.writerow({**row, "step": self.step, "seconds": time.perf_counter() - start})
+                        log_file.flush()
+                if writer and self.step % self.config.checkpoint_every == 0:
+                    self.save()
+        finally:
+            bar.close()
+            if writer:
+                if self.step > 0:
+                    self.save()
+                log_file.close()
+        return terms
+
+
+def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    return json.loads(json.dumps(rng.bit_generator.state, default=int))
+
+
+def state_episodes(
+    path: str | Path, keys: tuple[str, ...] | None = None
+) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray]]:
+    """The state backbone fitted on an episode file, its episodes as tokens (T, 1, C) and
+    their timestamps."""
+    from odeplan.backbones.state import DEFAULT_KEYS
+    from odeplan.data import EpisodeReader
+
+    episodes = list(EpisodeReader(path).episodes())
+    if not episodes:
+        raise UsageError(f"{path} holds no episodes")
+    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS)
+    tokens = [backbone.encode(e.obs).numpy() for e in episodes]
+    return backbone, tokens, [e.timestamps for e in episodes]

@@ -1,0 +1,90 @@
+"""Training: schedules, exact resumption, checkpoint versions, a bounded first-order target."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from odeplan.backbones.state import StateBackbone
+from odeplan.checkpoint import CheckpointError
+from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
+from odeplan.train import TrainConfig, Trainer, schedules
+from odeplan.world import ODEWorld
+
+
+def synthetic_episodes(n: int = 6, t: int = 40, seed: int = 0):
+    """Smooth 4-D trajectories that settle at a random goal (a damped approach)."""
+    rng = np.random.default_rng(seed)
+    episodes, stamps = [], []
+    for _ in range(n):
+        start, goal = rng.normal(size=4), rng.normal(size=4)
+        frames = np.arange(t)[:, None]
+        x = goal + (start - goal) * np.exp(-frames / 10.0)
+        episodes.append(x.astype(np.float32)[:, None, :])
+        stamps.append(np.arange(t) * 0.05)
+    return episodes, stamps
+
+
+def make_trainer(tmp_path, steps=6, **train) -> Trainer:
+    episodes, stamps = synthetic_episodes()
+    backbone = StateBackbone(("x",), np.zeros(4), np.ones(4))
+    config = TrainConfig(steps=steps, batch_episodes=4, warmup=2, log_every=1, checkpoint_every=1000, **train)
+    return Trainer(
+        ModelConfig(tokens=(1, 4), latent_dim=16, heads=2, depth=1, velocity_hidden=32),
+        LossConfig(),
+        config,
+        backbone,
+        TargetSampler(episodes, stamps, horizon_s=config.horizon_s, windows=config.windows),
+        tmp_path,
+    )
+
+
+def test_schedules_warm_up_then_decay_the_velocity_field_from_80_percent():
+    world, velocity = schedules(TrainConfig(steps=100, warmup=10))
+    assert world(0) == pytest.approx(0.1) and velocity(4) == pytest.approx(0.5)
+    assert world(10) == pytest.approx(1.0) and world(55) == pytest.approx(0.5, abs=0.01) and world(100) < 1e-6
+    assert all(velocity(s) == 1.0 for s in range(10, 81))
+    assert velocity(90) == pytest.approx(0.5, abs=0.01) and velocity(100) < 1e-6
+
+
+def test_resuming_from_a_checkpoint_is_exact(tmp_path):
+    straight = make_trainer(tmp_path / "a")
+    straight.run(progress=False)
+    first = make_trainer(tmp_path / "b", steps=6)
+    first.config = TrainConfig(steps=3, batch_episodes=4, warmup=2, log_every=1, checkpoint_every=1000)
+    first.run(progress=False)
+    resumed = make_trainer(tmp_path / "b")  # a new process: fresh objects, state from disk
+    resumed.resume(tmp_path / "b" / "checkpoint")
+    assert resumed.step == 3
+    resumed.run(progress=False)
+    for (name, a), (_, b) in zip(straight.model.state_dict().items(), resumed.model.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    rows = (tmp_path / "b" / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("step,loss,rec,velocity") and len(rows) == 1 + 6
+
+
+def test_checkpoint_of_another_format_version_names_both(tmp_path):
+    trainer = make_trainer(tmp_path, steps=3)
+    trainer.run(progress=False)
+    world = ODEWorld.load(tmp_path / "checkpoint")
+    pred = world.predict(torch.zeros(2, 1, 4), torch.ones(2, 1, 4), torch.linspace(0, 0.5, 6))
+    assert pred.shape == (6, 2, 1, 4) and torch.isfinite(pred).all()
+    config_file = tmp_path / "checkpoint" / "config.json"
+    config = json.loads(config_file.read_text())
+    config["format_version"] = 7
+    config_file.write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match="format version 7; this odeplan reads format version 1"):
+        ODEWorld.load(tmp_path / "checkpoint")
+
+
+def test_first_order_target_scale_stays_bounded_over_training(tmp_path):
+    """The LayerNorm on z bounds E‖ż‖² / Var(z): it must not run away as f_dyn trains."""
+    trainer = make_trainer(tmp_path, steps=300, lr=3e-3)
+    ratios = []
+    while trainer.step < trainer.config.steps:
+        ratios.append(trainer.train_step()["zdot_over_zvar"])
+    early, late = np.median(ratios[20:60]), np.median(ratios[-40:])
+    assert late < 5 * early and max(ratios) < 1e3, (early, late, max(ratios))
