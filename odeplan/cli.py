@@ -152,6 +152,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         trainer.resume(Path(args.out) / "checkpoint")
     trainer.run(progress=not args.quiet)
+    if trainer.rank != 0:  # under torchrun only rank 0 evaluates and writes
+        return 0
     world = ODEWorld.load(Path(args.out) / "checkpoint")
     result = prediction_errors(world, test_eps, test_ts)
     result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
