@@ -14,40 +14,39 @@ def _random_q(arm, rng):
     return rng.uniform(arm.q_min + 0.2, arm.q_max - 0.2)
 
 
+def central_differences(f, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Columns f(q, j, ε) / 2ε, where f returns the change between q + ε e_j and q − ε e_j."""
+    return np.column_stack([f(q, j, eps) / (2 * eps) for j in range(q.shape[0])])
+
+
 def test_site_position_jacobian_matches_finite_differences(panda):
     _, _, arm = panda
     ik = DiffIK(arm)
     rng = np.random.default_rng(0)
+
+    def diff(q, j, eps):
+        dq = np.eye(7)[j] * eps
+        return ik.forward(q + dq)[0] - ik.forward(q - dq)[0]
+
     for _ in range(10):
         q = _random_q(arm, rng)
-        _, _, jp, _ = ik.forward(q)
-        eps = 1e-6
-        fd = np.zeros((3, 7))
-        for j in range(7):
-            dq = np.zeros(7)
-            dq[j] = eps
-            fd[:, j] = (ik.forward(q + dq)[0] - ik.forward(q - dq)[0]) / (2 * eps)
-        np.testing.assert_allclose(jp, fd, atol=1e-7)
+        np.testing.assert_allclose(ik.forward(q)[2], central_differences(diff, q), atol=1e-7)
 
 
 def test_site_rotation_jacobian_matches_finite_differences(panda):
     """J_r maps joint rates to the world-frame angular velocity of the site: the
-    rotation vector from quat(q) to quat(q + ε e_j) is ε J_r[:, j]."""
+    rotation vector from quat(q − ε e_j) to quat(q + ε e_j) is 2ε J_r[:, j]."""
     _, _, arm = panda
     ik = DiffIK(arm)
     rng = np.random.default_rng(1)
+
+    def diff(q, j, eps):
+        dq = np.eye(7)[j] * eps
+        return orientation_error(ik.forward(q + dq)[1], ik.forward(q - dq)[1])
+
     for _ in range(10):
         q = _random_q(arm, rng)
-        _, _quat, _, jr = ik.forward(q)
-        eps = 1e-6
-        fd = np.zeros((3, 7))
-        for j in range(7):
-            dq = np.zeros(7)
-            dq[j] = eps
-            plus = ik.forward(q + dq)[1]
-            minus = ik.forward(q - dq)[1]
-            fd[:, j] = orientation_error(plus, minus) / (2 * eps)
-        np.testing.assert_allclose(jr, fd, atol=1e-7)
+        np.testing.assert_allclose(ik.forward(q)[3], central_differences(diff, q), atol=1e-7)
 
 
 def test_torque_rows_are_the_inverse_dynamics(panda):
