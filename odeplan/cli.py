@@ -94,6 +94,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from sims import bench
 
+    if args.what == "world-model":
+        return _bench_world(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -117,13 +119,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-SIZES = {
-    # latent_dim, depth, velocity_hidden, steps, batch_episodes, warmup
-    "ci": (32, 1, 128, 600, 16, 60),
-    "default": (64, 2, 256, 6000, 16, 500),
-}
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -134,6 +129,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.obs != "state":
         raise UsageError(f"--obs {args.obs!r} is not available yet; expected 'state'")
+    from odeplan.bench_world import SIZES
+
     latent, depth, hidden, steps, batch, warmup = SIZES[args.size]
     steps = args.steps or steps
     backbone, episodes, stamps = state_episodes(args.data)
@@ -164,6 +161,31 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_world(args: argparse.Namespace) -> int:
+    from odeplan.bench_world import VARIANTS, bench_world_model
+
+    data = args.data
+    if data is None:  # collect Push demonstrations first
+        from sims.collect import collect
+
+        episodes = {"ci": 40, "default": 100}[args.size]
+        data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")
+        collect("push", episodes, data, image_size=0, progress=not args.quiet)
+    result = bench_world_model(data, args.size, out=args.out, progress=not args.quiet)
+    rows = [
+        [name, result[name]["state_mse_16"], result[name]["state_mse_64"], result[name]["dyn_recon_mse"],
+         result[name]["effective_rank"], result[name]["latent_dim"]]
+        for name in VARIANTS
+    ]  # fmt: skip
+    rows.append(["copy first frame", result["copy_state_mse_16"], result["copy_state_mse_64"], "", "", ""])
+    rows.append(["linear extrapolation", result["linear_state_mse_16"], result["linear_state_mse_64"], "", "", ""])
+    print(table(rows, ["model", "state MSE 16", "state MSE 64", "dyn recon MSE", "effective rank", "latent dim"]))
+    extra = ["interp_mse", "linear_interp_mse", "backward_16", "backward_copy_16", "rollout64_ms"]
+    print(table([[k, result[k]] for k in [*extra, "feature_effective_rank"]], ["", "value"]))
+    write_json(args.json, result)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 
@@ -189,12 +211,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts")
-    p.add_argument("what", choices=("tracker", "sim", "experts"))
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model"))
     p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
     p.add_argument("--steps", type=_positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=_positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
     p.add_argument("--seeds", type=_positive_int, default=100, help="experts: seeds per task")
+    p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget")
+    p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
+    p.add_argument("--out", default=None, help="world-model: run folder")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_bench)
@@ -203,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="HDF5 demonstrations")
     p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv, eval.json")
     p.add_argument("--obs", choices=("state", "pixels"), default="state")
-    p.add_argument("--size", choices=tuple(SIZES), default="default")
+    p.add_argument("--size", choices=("ci", "default"), default="default")
     p.add_argument("--steps", type=_positive_int, default=None, help="override the size's step count")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")

@@ -7,6 +7,8 @@ copying s_0 and extrapolating linearly from the frame before the anchor.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -56,3 +58,65 @@ def reconstruction_error(world: ODEWorld, episodes: list[np.ndarray], max_offset
             rec = world.model.decode(world.model.encode(s_t, s_0), s_0)
             errors.append(float(((rec - s_t) ** 2).mean()))
     return float(np.mean(errors))
+
+
+def effective_rank(x: np.ndarray) -> float:
+    """RankMe: exp of the entropy of the normalised singular values of x (samples, dims)."""
+    x = np.asarray(x, dtype=np.float64)
+    sv = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    p = sv / max(sv.sum(), 1e-12) + 1e-12
+    return float(np.exp(-(p * np.log(p)).sum()))
+
+
+def latent_ranks(world: ODEWorld, episodes: list[np.ndarray], seed: int = 0) -> dict[str, float]:
+    """Effective rank of z = f_dyn(s_t; s_0) over held-out (s_0, s_t) pairs, and of the features s_t."""
+    rng = np.random.default_rng(seed)
+    zs, ss = [], []
+    with torch.inference_mode():
+        for states in episodes:
+            i0 = rng.integers(0, states.shape[0], 16)
+            it = np.minimum(i0 + rng.integers(0, 51, 16), states.shape[0] - 1)
+            s_0, s_t = torch.from_numpy(states[i0]), torch.from_numpy(states[it])
+            zs.append(world.model.encode(s_t, s_0).flatten(1).numpy())
+            ss.append(states[it].reshape(len(it), -1))
+    return {
+        "effective_rank": effective_rank(np.concatenate(zs)),
+        "feature_effective_rank": effective_rank(np.concatenate(ss)),
+    }
+
+
+def backward_error(world: ODEWorld, episodes: list[np.ndarray], frames: int = 16, seed: int = 0) -> dict[str, float]:
+    """Receding-horizon backward prediction ``frames`` frames back from a random anchor, against
+    the recorded frame and against copying the anchor."""
+    rng = np.random.default_rng(seed)
+    every = max(1, round(0.05 / world.frame_tau))  # frames per re-anchoring step (Δτ ≈ 0.05)
+    steps = max(1, frames // every)
+    model_err, copy_err = [], []
+    for states in episodes:
+        if states.shape[0] <= steps * every:
+            continue
+        anchors = rng.integers(steps * every, states.shape[0], 8)
+        s = torch.from_numpy(states[anchors])
+        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
+        pred = world.receding(s, goal, steps, dtau=every * world.frame_tau, backward=True)[-1].numpy()
+        truth = states[anchors - steps * every]
+        model_err.extend(((pred - truth) ** 2).mean(axis=(1, 2)).tolist())
+        copy_err.extend(((states[anchors] - truth) ** 2).mean(axis=(1, 2)).tolist())
+    return {f"backward_{frames}": float(np.mean(model_err)), f"backward_copy_{frames}": float(np.mean(copy_err))}
+
+
+def rollout_ms(world: ODEWorld, tokens: tuple[int, int], frames: int = 64, repeats: int = 20) -> float:
+    """Median time [ms] of one 64-frame latent rollout with decoding, batch 1, one thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        s_0 = torch.zeros(1, *tokens)
+        taus = torch.arange(frames + 1, dtype=torch.float32) * world.frame_tau
+        times = []
+        for _ in range(repeats + 2):
+            start = time.perf_counter()
+            world.predict(s_0, s_0, taus)
+            times.append(time.perf_counter() - start)
+        return float(np.median(times[2:]) * 1e3)
+    finally:
+        torch.set_num_threads(threads)

@@ -99,12 +99,15 @@ def integrate(
     grad: bool = False,
     rtol: float = 1e-5,
     atol: float = 1e-6,
+    dense: bool = False,
 ) -> torch.Tensor:
     """z at every τ of ``taus`` starting from z0 at taus[0]: (T, B, D).
 
     Fixed-step methods split each interval of the grid into equal steps no longer
-    than ``step``; ``dopri5`` adapts its steps to ``rtol``/``atol``. Without ``grad`` the
-    integration runs under ``torch.inference_mode``."""
+    than ``step``; with ``dense`` they step across the whole span instead and
+    interpolate the outputs (cubic Hermite), so a fine output grid costs no more
+    evaluations than a coarse one. ``dopri5`` adapts its steps to ``rtol``/``atol``.
+    Without ``grad`` the integration runs under ``torch.inference_mode``."""
     taus = torch.as_tensor(taus, dtype=z0.dtype, device=z0.device)
     _check(z0, taus, method, step)
     context = contextlib.nullcontext() if grad else torch.inference_mode()
@@ -112,6 +115,8 @@ def integrate(
         if method in ADAPTIVE:
             return _adaptive(field, z0, taus, method, rtol, atol)
         tableau = TABLEAUS[method]
+        if dense:
+            return _dense(field, z0, taus.tolist(), tableau, step)
         batch = z0.shape[0]
         out = [z0]
         z = z0
@@ -139,3 +144,29 @@ def _adaptive(
         return field(z, t.expand(batch))
 
     return odeint(f, z0, taus, method=method, rtol=rtol, atol=atol)
+
+
+def _dense(field: Field, z0: torch.Tensor, grid: list[float], tableau: Tableau, step: float) -> torch.Tensor:
+    """Steps of ``step`` across the whole grid, and every output between two steps by cubic
+    Hermite interpolation of the states and their derivatives at the step ends (third-order
+    accurate between steps, exact at them): many output times cost no extra evaluations."""
+    batch = z0.shape[0]
+    span = grid[-1] - grid[0]
+    n = max(1, math.ceil(abs(span) / step - 1e-9))
+    h = span / n
+    knots = [grid[0] + k * h for k in range(n + 1)]
+    zs, fs = [z0], []
+    z = z0
+    for k in range(n):
+        tau = torch.full((batch,), knots[k], dtype=z0.dtype, device=z0.device)
+        fs.append(field(z, tau))
+        z = rk_step(field, z, tau, h, tableau)
+        zs.append(z)
+    fs.append(field(z, torch.full((batch,), knots[-1], dtype=z0.dtype, device=z0.device)))
+    out = []
+    for t in grid:
+        k = min(n - 1, max(0, int((t - grid[0]) / h))) if h != 0 else 0
+        u = (t - knots[k]) / h if h != 0 else 0.0
+        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+        out.append(h00 * zs[k] + h10 * h * fs[k] + h01 * zs[k + 1] + h11 * h * fs[k + 1])
+    return torch.stack(out)

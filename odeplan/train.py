@@ -32,7 +32,8 @@ from tqdm import tqdm
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
-from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler, ptflow_loss
+from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler
+from odeplan.ptflow.loss import objective_loss
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ class LossModule(nn.Module):
         self.model, self.config = model, config
 
     def forward(self, batch: Sample) -> tuple[torch.Tensor, dict[str, float]]:
-        return ptflow_loss(self.model, batch, self.config)
+        return objective_loss(self.model, batch, self.config)
 
 
 @dataclass
@@ -138,6 +139,7 @@ class Trainer:
             "loss": dataclasses.asdict(self.loss_config),
             "train": dataclasses.asdict(self.config),
             "backbone": {"kind": "state", **self.backbone.state_dict()},
+            "frame_s": self.sampler.frame_tau[0] * self.sampler.horizon_s,
             "step": self.step,
         }
 
@@ -164,7 +166,9 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         lr_world, lr_velocity = self.set_lr()
-        batch = self.sampler.sample(self.rng, self.config.batch_episodes)
+        objective, ahead = self.loss_config.objective, self.loss_config.ahead
+        ahead = 0 if objective == "first_order" else (1 if objective == "discrete" else ahead)
+        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead)
         loss, terms = self.loss_module(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

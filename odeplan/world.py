@@ -16,16 +16,28 @@ from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import ModelConfig, PTFlow
-from odeplan.solvers import integrate
+from odeplan.solvers import Field, integrate
+
+
+def _signed(field: Field, sign: float) -> Field:
+    """v, or −v for backward prediction."""
+    if sign > 0:
+        return field
+    return lambda z, t: -field(z, t)
 
 
 @dataclass
 class ODEWorld:
+    """model, backbone; horizon_s [s] (τ = t / horizon_s); the ODE method and step;
+    objective: 'discrete' models step frame by frame (``frame_tau`` long) instead."""
+
     model: PTFlow
     backbone: StateBackbone
     horizon_s: float = 2.5
     method: str = "rk4"
     step: float = 0.05
+    objective: str = "first_order"
+    frame_tau: float = 0.02
 
     @staticmethod
     def load(directory: str | Path, method: str = "rk4", step: float = 0.05) -> ODEWorld:
@@ -38,7 +50,10 @@ class ODEWorld:
         if config["backbone"].get("kind") != "state":
             raise UsageError(f"backbone kind {config['backbone'].get('kind')!r} is not supported by this loader")
         backbone = StateBackbone.from_state_dict(config["backbone"])
-        return ODEWorld(model, backbone, float(config["train"]["horizon_s"]), method, step)
+        horizon = float(config["train"]["horizon_s"])
+        objective = config["loss"].get("objective", "first_order")
+        frame_tau = float(config.get("frame_s", 0.05)) / horizon
+        return ODEWorld(model, backbone, horizon, method, step, objective, frame_tau)
 
     def latents(self, s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
         """z at every τ: (T, B, K, D)."""
@@ -47,11 +62,54 @@ class ODEWorld:
         with torch.inference_mode():
             z_0 = self.model.encode(s_0, s_0)
             c = self.model.encode(goal, s_0)
-            z = integrate(self.model.field(z_0, c), z_0.flatten(1), taus, self.method, self.step)
+            if self.objective == "discrete":
+                return self._discrete(z_0, c, taus)
+            dense = self.method in ("euler", "midpoint", "rk4")
+            z = integrate(self.model.field(z_0, c), z_0.flatten(1), taus, self.method, self.step, dense=dense)
         return z.view(z.shape[0], *z_0.shape)
+
+    def _discrete(self, z_0: torch.Tensor, c: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        """Autoregressive next-frame steps; reports the step nearest each τ (forward only)."""
+        frames = torch.round((taus - taus[0]) / self.frame_tau).long()
+        if (frames < 0).any():
+            raise UsageError("the discrete predictor cannot predict backward in time")
+        zero = torch.zeros(z_0.shape[0])
+        z, out, k = z_0, [], 0
+        for f in frames.tolist():
+            while k < f:
+                z = z + self.model.velocity(z, zero, z_0, c)
+                k += 1
+            out.append(z)
+        return torch.stack(out)
+
+    def receding(
+        self, s_0: torch.Tensor, goal: torch.Tensor, steps: int, dtau: float = 0.05, backward: bool = False
+    ) -> torch.Tensor:
+        """Receding-horizon rollout: every ``dtau`` re-anchor at the newest (decoded) state, as in
+        closed-loop planning; ``backward`` integrates −v. Returns the states after each step
+        (steps, B, N, C)."""
+        if self.objective == "discrete" and backward:
+            raise UsageError("the discrete predictor cannot predict backward in time")
+        sign = -1.0 if backward else 1.0
+        s, out = s_0, []
+        with torch.inference_mode():
+            for _ in range(steps):
+                z_0 = self.model.encode(s, s)
+                c = self.model.encode(goal, s)
+                if self.objective == "discrete":
+                    z = self._discrete(z_0, c, torch.tensor([0.0, dtau]))[-1]
+                else:
+                    field = _signed(self.model.field(z_0, c), sign)
+                    z = integrate(field, z_0.flatten(1), [0.0, dtau], self.method, self.step)
+                    z = z[-1].view_as(z_0)
+                s = self.model.decode(z, s)
+                out.append(s)
+        return torch.stack(out)
 
     def predict(self, s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
         """Predicted feature tokens at every τ of ``taus`` (taus[0] is s_0's time): (T, B, N, C)."""
         z = self.latents(s_0, goal, taus)
-        with torch.inference_mode():
-            return torch.stack([self.model.decode(zt, s_0) for zt in z])
+        t, b = z.shape[:2]
+        with torch.inference_mode():  # every time step decoded in one batch
+            anchors = s_0.unsqueeze(0).expand(t, *s_0.shape).reshape(t * b, *s_0.shape[1:])
+            return self.model.decode(z.reshape(t * b, *z.shape[2:]), anchors).view(t, b, *s_0.shape[1:])

@@ -38,13 +38,16 @@ def sg_derivative(states: np.ndarray, index: np.ndarray) -> np.ndarray:
 @dataclass
 class Sample:
     """A batch of training samples, tensors with batch B first: s_0, s_t, goal (B, N, C),
-    s_dot (B, N, C) = dṡ/dτ, tau (B,)."""
+    s_dot (B, N, C) = dṡ/dτ, tau (B,); for the consistency and discrete baselines also the
+    state a few frames later and its τ."""
 
     s_0: torch.Tensor
     s_t: torch.Tensor
     s_dot: torch.Tensor
     goal: torch.Tensor
     tau: torch.Tensor
+    s_ahead: torch.Tensor | None = None  # the state ``ahead`` frames after s_t (held at the end)
+    tau_ahead: torch.Tensor | None = None
 
 
 class TargetSampler:
@@ -81,9 +84,10 @@ class TargetSampler:
             self.frame_tau.append(float(np.median(np.diff(ts))) / horizon_s if len(ts) > 1 else 1.0)
         self.horizon_s, self.tau_max, self.windows = horizon_s, tau_max, windows
 
-    def sample(self, rng: np.random.Generator, episodes: int) -> Sample:
-        """``episodes`` episodes drawn with replacement, ``windows`` samples each."""
-        s0, st, sd, goal, tau = [], [], [], [], []
+    def sample(self, rng: np.random.Generator, episodes: int, ahead: int = 0) -> Sample:
+        """``episodes`` episodes drawn with replacement, ``windows`` samples each; with
+        ``ahead`` > 0 also the state that many frames after s_t."""
+        s0, st, sd, goal, tau, sa, ta = [], [], [], [], [], [], []
         for e in rng.integers(0, len(self.episodes), episodes):
             states, taus, dtau = self.episodes[e], self.taus[e], self.frame_tau[e]
             t = states.shape[0]
@@ -96,4 +100,11 @@ class TargetSampler:
             sd.append(sg_derivative(states, i) / dtau)
             goal.append(np.repeat(states[-1:], self.windows, axis=0))
             tau.append(taus[held] - taus[i0] + (i - held) * dtau)
-        return Sample(*(torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (s0, st, sd, goal, tau)))
+            if ahead:
+                j = i + ahead
+                held_j = np.minimum(j, t - 1)
+                sa.append(states[held_j])
+                ta.append(taus[held_j] - taus[i0] + (j - held_j) * dtau)
+        batch = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (s0, st, sd, goal, tau)]
+        extra = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (sa, ta)] if ahead else [None, None]
+        return Sample(*batch, *extra)

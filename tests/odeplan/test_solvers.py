@@ -80,3 +80,17 @@ def test_bad_arguments_are_named():
         integrate(linear, Z0, [0, 1], step=0.0)
     with pytest.raises(UsageError, match="NaN"):
         integrate(linear, torch.full((1, 2), float("nan"), dtype=torch.float64), [0, 1])
+
+
+def test_dense_output_matches_the_solution_between_steps_at_no_extra_cost():
+    calls = []
+
+    def counted(z, tau):
+        calls.append(1)
+        return linear(z, tau)
+
+    fine = torch.linspace(0, 1, 101, dtype=torch.float64)
+    z = integrate(counted, Z0, fine, "rk4", step=0.05, dense=True)
+    assert len(calls) == 20 * 4 + 21  # 20 RK4 steps and the derivative at each knot
+    for i in (0, 7, 50, 63, 100):
+        np.testing.assert_allclose(z[i].numpy(), exact(Z0, float(fine[i])).numpy(), atol=2e-5)

@@ -1,0 +1,135 @@
+"""``odeplan bench world-model``: ODEWorld and the paper's baselines, same data and budget.
+
+Every model is trained with the same configuration and steps on the same
+episodes and scored on the same held-out ones (the last tenth):
+
+- ``odeworld``: PT-Flow (first-order supervision, decoupled, stop-gradient);
+- ``discrete``: a JEPA-style next-frame latent predictor (the velocity network as a
+  residual step, matched to the encoding of the next frame);
+- ``no_decoupling``: f_dyn and g_dyn not conditioned on s_0;
+- ``consistency``: the integrated latent matched to the encoding 4 frames ahead
+  instead of first-order supervision;
+- ``no_stopgrad``: PT-Flow without the stop-gradient on its target.
+
+Besides, a PT-Flow model trained on every third frame is scored on the skipped
+frames against linear interpolation of the observed ones (any temporal resolution).
+State observations are scored in the normalised state space; the pixel figures
+(PSNR, SSIM) need the image backbones and are reported as null until then.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
+from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
+from odeplan.train import TrainConfig, Trainer, state_episodes
+from odeplan.world import ODEWorld
+
+VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
+    "odeworld": ({}, {}),
+    "discrete": ({}, {"objective": "discrete"}),
+    "no_decoupling": ({"decoupled": False}, {}),
+    "consistency": ({}, {"objective": "consistency", "ahead": 4}),
+    "no_stopgrad": ({}, {"stop_gradient": False}),
+}
+
+SIZES = {
+    # latent_dim, depth, velocity_hidden, steps, batch_episodes, warmup
+    "ci": (32, 1, 128, 600, 16, 60),
+    "default": (64, 2, 256, 6000, 16, 500),
+}
+
+
+def _train(
+    name: str,
+    model_kw: dict[str, Any],
+    loss_kw: dict[str, Any],
+    size: str,
+    backbone: Any,
+    episodes: list[np.ndarray],
+    stamps: list[np.ndarray],
+    out: Path,
+    seed: int,
+    progress: bool,
+) -> ODEWorld:
+    latent, depth, hidden, steps, batch, warmup = SIZES[size]
+    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed)
+    model = ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden, **model_kw)
+    trainer = Trainer(
+        model,
+        LossConfig(**loss_kw),
+        config,
+        backbone,
+        TargetSampler(episodes, stamps, horizon_s=config.horizon_s, windows=config.windows),
+        out / name,
+    )
+    trainer.run(progress=progress)
+    return ODEWorld.load(out / name / "checkpoint")
+
+
+def interpolation_errors(world: ODEWorld, episodes: list[np.ndarray], seed: int = 0) -> dict[str, float]:
+    """A model trained on every third frame, scored on the two skipped frames after each observed
+    anchor, beside linear interpolation between the observed frames around them."""
+    rng = np.random.default_rng(seed)
+    model_err, linear_err = [], []
+    fine_tau = world.frame_tau / 3  # the original frame spacing
+    for states in episodes:
+        t = states.shape[0]
+        anchors = 3 * rng.integers(0, (t - 4) // 3, 8)
+        s_0 = torch.from_numpy(states[anchors])
+        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
+        pred = world.predict(s_0, goal, torch.tensor([0.0, fine_tau, 2 * fine_tau])).numpy()
+        for k in (1, 2):
+            truth = states[anchors + k]
+            linear = states[anchors] + (k / 3) * (states[anchors + 3] - states[anchors])
+            model_err.extend(((pred[k] - truth) ** 2).mean(axis=(1, 2)).tolist())
+            linear_err.extend(((linear - truth) ** 2).mean(axis=(1, 2)).tolist())
+    return {"interp_mse": float(np.mean(model_err)), "linear_interp_mse": float(np.mean(linear_err))}
+
+
+def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None = None, seed: int = 0,
+                      progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """Train and score every variant; returns the JSON of ``odeplan bench world-model``."""
+    backbone, episodes, stamps = state_episodes(data)
+    held = max(1, len(episodes) // 10)
+    train_eps, test_eps, train_ts, test_ts = episodes[:-held], episodes[-held:], stamps[:-held], stamps[-held:]
+    folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="odeplan-bench-"))
+    result: dict[str, Any] = {"size": size, "obs": "state", "train_episodes": len(train_eps), "test_episodes": held}
+    worlds = {}
+    for name, (model_kw, loss_kw) in VARIANTS.items():
+        world = _train(name, model_kw, loss_kw, size, backbone, train_eps, train_ts, folder, seed, progress)
+        worlds[name] = world
+        errors = prediction_errors(world, test_eps, test_ts)
+        ranks = latent_ranks(world, test_eps)
+        cfg = world.model.config
+        result[name] = {
+            "state_mse_16": errors["model_16"],
+            "state_mse_64": errors["model_64"],
+            "dyn_recon_mse": reconstruction_error(world, test_eps),
+            "effective_rank": ranks["effective_rank"],
+            "latent_dim": cfg.latent_tokens * cfg.latent_dim,
+            "psnr_16": None, "psnr_64": None, "ssim_16": None, "ssim_64": None, "dyn_recon_psnr": None,
+        }  # fmt: skip
+        result["copy_state_mse_16"], result["copy_state_mse_64"] = errors["copy_16"], errors["copy_64"]
+        result["linear_state_mse_16"], result["linear_state_mse_64"] = errors["linear_16"], errors["linear_64"]
+        result["feature_effective_rank"] = ranks["feature_effective_rank"]
+    sub_eps = [e[::3] for e in train_eps]
+    sub_ts = [ts[::3] for ts in train_ts]
+    sparse = _train("odeworld_every_third", {}, {}, size, backbone, sub_eps, sub_ts, folder, seed, progress)
+    result.update(interpolation_errors(sparse, test_eps))
+    result.update(backward_error(worlds["odeworld"], test_eps))
+    result["rollout64_ms"] = rollout_ms(worlds["odeworld"], backbone.tokens)
+    result.update({"ae_psnr": None, "copy_psnr_16": None, "interp_psnr": None, "linear_interp_psnr": None,
+                   "backward_psnr_16": None})  # fmt: skip
+    result["run_folder"] = str(folder)
+    result["train_config"] = dataclasses.asdict(
+        TrainConfig(steps=SIZES[size][3], warmup=min(SIZES[size][5], SIZES[size][3] // 10))
+    )
+    return result
