@@ -24,6 +24,7 @@ from safetensors.torch import load_file, save_file
 from odeplan.exceptions import OdeplanError
 
 FORMAT = "odeplan.ptflow"
+BACKBONE_FORMAT = "odeplan.backbone"
 FORMAT_VERSION = 1
 
 
@@ -36,6 +37,7 @@ def save(
     config: dict[str, Any],
     weights: dict[str, torch.Tensor],
     train_state: dict[str, torch.Tensor] | None = None,
+    kind: str = "odeplan.ptflow",
 ) -> Path:
     """Write a checkpoint atomically; ``config`` must be JSON-serialisable."""
     final = Path(directory)
@@ -48,7 +50,7 @@ def save(
         save_file(
             {k: v.detach().contiguous().cpu() for k, v in train_state.items()}, str(tmp / "train_state.safetensors")
         )
-    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **config}
+    payload = {"format": kind, "format_version": FORMAT_VERSION, **config}
     (tmp / "config.json").write_text(json.dumps(payload, indent=2) + "\n")
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
@@ -59,7 +61,7 @@ def save(
 
 
 def load(
-    directory: str | Path, train_state: bool = False
+    directory: str | Path, train_state: bool = False, kind: str = "odeplan.ptflow"
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """(config, weights, train_state) of a checkpoint; raises CheckpointError with both
     versions named when the format version differs from this odeplan's."""
@@ -70,8 +72,8 @@ def load(
     if not config_file.exists():
         raise CheckpointError(f"no checkpoint at {directory} (expected {config_file})")
     config = json.loads(config_file.read_text())
-    if config.get("format") != FORMAT:
-        raise CheckpointError(f"{directory} is not an odeplan PT-Flow checkpoint (format {config.get('format')!r})")
+    if config.get("format") != kind:
+        raise CheckpointError(f"{directory} is not a {kind!r} checkpoint (its format is {config.get('format')!r})")
     version = config.get("format_version")
     if version != FORMAT_VERSION:
         raise CheckpointError(

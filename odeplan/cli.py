@@ -122,18 +122,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from odeplan.bench_world import SIZES
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
     from odeplan.train import TrainConfig, Trainer, state_episodes
     from odeplan.world import ODEWorld
 
-    if args.obs != "state":
-        raise UsageError(f"--obs {args.obs!r} is not available yet; expected 'state'")
-    from odeplan.bench_world import SIZES
-
     latent, depth, hidden, steps, batch, warmup = SIZES[args.size]
     steps = args.steps or steps
-    backbone, episodes, stamps = state_episodes(args.data)
+    frames: list[Any] = []
+    if args.obs == "pixels":
+        from odeplan.backbones.train_conv import PixelBackboneRef, episode_frames, pixel_episodes
+
+        if not args.backbone:
+            raise UsageError("--obs pixels needs --backbone DIR (made by odeplan train-backbone)")
+        _, episodes, stamps = pixel_episodes(args.data, args.backbone)
+        backbone: Any = PixelBackboneRef(args.backbone)
+        frames = episode_frames(args.data)[0]
+    else:
+        backbone, episodes, stamps = state_episodes(args.data)
     held_out = max(1, len(episodes) // 10)
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
@@ -154,9 +161,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     world = ODEWorld.load(Path(args.out) / "checkpoint")
     result = prediction_errors(world, test_eps, test_ts)
     result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
+    if frames:
+        from odeplan.evaluate import pixel_scores
+
+        result.update(pixel_scores(world, frames[-held_out:], test_eps, test_ts))
     result["held_out_episodes"] = float(len(test_eps))
     rows = [[k, v] for k, v in sorted(result.items())]
-    print(table(rows, ["held-out metric (normalised state MSE)", "value"]))
+    unit = "feature MSE" if frames else "normalised state MSE"
+    print(table(rows, [f"held-out metric ({unit}; PSNR in dB)", "value"]))
     write_json(args.json or str(Path(args.out) / "eval.json"), {k: float(np.float64(v)) for k, v in result.items()})
     return 0
 
@@ -183,6 +195,19 @@ def _bench_world(args: argparse.Namespace) -> int:
     extra = ["interp_mse", "linear_interp_mse", "backward_16", "backward_copy_16", "rollout64_ms"]
     print(table([[k, result[k]] for k in [*extra, "feature_effective_rank"]], ["", "value"]))
     write_json(args.json, result)
+    return 0
+
+
+def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from odeplan.backbones.conv import ConvConfig
+    from odeplan.backbones.train_conv import episode_frames, train_backbone
+
+    size = int(episode_frames(args.data)[0][0].shape[1])
+    result = train_backbone(
+        args.data, args.out, ConvConfig(image_size=size, channels=args.channels), steps=args.steps, seed=args.seed,
+        progress=not args.quiet,
+    )  # fmt: skip
+    print(f"{args.out}: held-out reconstruction PSNR {result['ae_psnr']:.2f} dB")
     return 0
 
 
@@ -228,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="HDF5 demonstrations")
     p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv, eval.json")
     p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--backbone", default=None, help="pixels: the image backbone (odeplan train-backbone)")
     p.add_argument("--size", choices=("ci", "default"), default="default")
     p.add_argument("--steps", type=_positive_int, default=None, help="override the size's step count")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
@@ -237,6 +263,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("train-backbone", help="train the convolutional image backbone on episode frames")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="backbone checkpoint folder")
+    p.add_argument("--steps", type=_positive_int, default=3000)
+    p.add_argument("--channels", type=_positive_int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_backbone)
 
     p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
     p.add_argument("--task", choices=TASK_CHOICES, default="push")

@@ -120,3 +120,43 @@ def rollout_ms(world: ODEWorld, tokens: tuple[int, int], frames: int = 64, repea
         return float(np.median(times[2:]) * 1e3)
     finally:
         torch.set_num_threads(threads)
+
+
+def pixel_scores(
+    world: ODEWorld,
+    frames: list[np.ndarray],
+    tokens: list[np.ndarray],
+    timestamps: list[np.ndarray],
+    horizons: tuple[int, ...] = (16, 64),
+    anchors_per_episode: int = 4,
+    seed: int = 0,
+) -> dict[str, float]:
+    """PSNR [dB] and SSIM of decoded predictions (g_obs(g_dyn(z_τ; s_0))) against the recorded
+    frames at each horizon, of copying the anchor frame, of the dynamics reconstruction
+    through g_dyn(f_dyn(s_t; s_0); s_0) and of the backbone's own reconstruction."""
+    from odeplan.backbones.conv import psnr, ssim
+
+    conv = world.backbone
+    rng = np.random.default_rng(seed)
+    acc: dict[str, list[float]] = {}
+    kmax = max(horizons)
+    for images, states, ts in zip(frames, tokens, timestamps, strict=True):
+        t = states.shape[0]
+        frame_tau = float(np.median(np.diff(ts))) / world.horizon_s
+        anchors = rng.integers(0, t, anchors_per_episode)
+        s_0 = torch.from_numpy(states[anchors])
+        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
+        pred = world.predict(s_0, goal, torch.arange(kmax + 1, dtype=torch.float32) * frame_tau)
+        with torch.inference_mode():
+            for k in horizons:
+                truth = images[np.minimum(anchors + k, t - 1)]
+                decoded = conv.decode(pred[k]).numpy()
+                acc.setdefault(f"psnr_{k}", []).append(psnr(decoded, truth))
+                acc.setdefault(f"ssim_{k}", []).append(ssim(decoded, truth))
+                acc.setdefault(f"copy_psnr_{k}", []).append(psnr(images[anchors], truth))
+            later = np.minimum(anchors + rng.integers(0, 51, len(anchors)), t - 1)
+            s_t = torch.from_numpy(states[later])
+            rec = world.model.decode(world.model.encode(s_t, s_0), s_0)
+            acc.setdefault("dyn_recon_psnr", []).append(psnr(conv.decode(rec).numpy(), images[later]))
+            acc.setdefault("ae_psnr", []).append(psnr(conv.decode(s_t).numpy(), images[later]))
+    return {k: float(np.mean(v)) for k, v in acc.items()}

@@ -106,7 +106,7 @@ class Trainer:
     model_config: ModelConfig
     loss_config: LossConfig
     config: TrainConfig
-    backbone: StateBackbone
+    backbone: Any  # StateBackbone or PixelBackboneRef: what the checkpoint records
     sampler: TargetSampler
     out: Path
     step: int = 0
@@ -138,7 +138,10 @@ class Trainer:
             "model": {**dataclasses.asdict(self.model_config), "tokens": list(self.model_config.tokens)},
             "loss": dataclasses.asdict(self.loss_config),
             "train": dataclasses.asdict(self.config),
-            "backbone": {"kind": "state", **self.backbone.state_dict()},
+            "backbone": {
+                "kind": "state" if isinstance(self.backbone, StateBackbone) else "conv",
+                **self.backbone.state_dict(),
+            },
             "frame_s": self.sampler.frame_tau[0] * self.sampler.horizon_s,
             "step": self.step,
         }

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -32,7 +33,7 @@ class ODEWorld:
     objective: 'discrete' models step frame by frame (``frame_tau`` long) instead."""
 
     model: PTFlow
-    backbone: StateBackbone
+    backbone: Any  # StateBackbone or ConvBackbone
     horizon_s: float = 2.5
     method: str = "rk4"
     step: float = 0.05
@@ -47,9 +48,19 @@ class ODEWorld:
         model = PTFlow(ModelConfig(**m))
         model.load_state_dict(weights)
         model.eval()
-        if config["backbone"].get("kind") != "state":
-            raise UsageError(f"backbone kind {config['backbone'].get('kind')!r} is not supported by this loader")
-        backbone = StateBackbone.from_state_dict(config["backbone"])
+        kind = config["backbone"].get("kind")
+        backbone: Any
+        if kind == "state":
+            backbone = StateBackbone.from_state_dict(config["backbone"])
+        elif kind == "conv":
+            from odeplan.backbones.train_conv import backbone_hash, load_backbone
+
+            where = config["backbone"]["directory"]
+            if backbone_hash(where) != config["backbone"]["hash"]:
+                raise UsageError(f"the image backbone at {where} is not the one this model was trained with")
+            backbone = load_backbone(where)
+        else:
+            raise UsageError(f"unknown backbone kind {kind!r}; expected 'state' or 'conv'")
         horizon = float(config["train"]["horizon_s"])
         objective = config["loss"].get("objective", "first_order")
         frame_tau = float(config.get("frame_s", 0.05)) / horizon

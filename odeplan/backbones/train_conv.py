@@ -1,0 +1,123 @@
+"""Training the convolutional backbone on episode frames, and caching its features.
+
+``train_backbone`` fits the autoencoder on every frame of a demonstration file
+(AdamW, cosine decay, progress bar) and writes a checkpoint. ``pixel_episodes``
+encodes each episode once and caches the tokens next to the episode file
+(``<file>.features/<backbone hash>.npz``), so PT-Flow training never re-encodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from odeplan import checkpoint
+from odeplan.backbones.conv import ConvBackbone, ConvConfig, image_loss, psnr
+from odeplan.data import EpisodeReader
+from odeplan.exceptions import UsageError
+
+IMAGE_KEY = "agentview_rgb"
+
+
+def episode_frames(path: str | Path, key: str = IMAGE_KEY) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    frames, stamps = [], []
+    for ep in EpisodeReader(path).episodes():
+        if key not in ep.obs:
+            raise UsageError(f"{path} has no {key!r} observations; collect with --image-size 64")
+        frames.append(ep.obs[key])
+        stamps.append(ep.timestamps)
+    return frames, stamps
+
+
+def train_backbone(
+    data: str | Path, out: str | Path, config: ConvConfig | None = None, steps: int = 3000, batch: int = 64,
+    lr: float = 1e-3, seed: int = 0, progress: bool = True,
+) -> dict[str, float]:  # fmt: skip
+    """Train on the frames of ``data`` (the last tenth of the episodes held out); returns the
+    held-out PSNR [dB] and writes the checkpoint to ``out``."""
+    frames, _ = episode_frames(data)
+    config = config or ConvConfig(image_size=int(frames[0].shape[1]))
+    held = max(1, len(frames) // 10)
+    train = np.concatenate(frames[:-held])
+    test = np.concatenate(frames[-held:])
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = ConvBackbone(config)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    bar = tqdm(range(steps), desc="train backbone", disable=not progress)
+    for step in bar:
+        for group in opt.param_groups:
+            group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / steps))
+        x = torch.from_numpy(train[rng.integers(0, len(train), batch)]).permute(0, 3, 1, 2).float() / 255
+        loss = image_loss(net.decode_pixels(net.encode_pixels(x)), x)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{float(loss):.4f}")
+    net.eval()
+    with torch.inference_mode():
+        recon = np.concatenate([net.decode(net.encode(torch.from_numpy(c))).numpy() for c in np.array_split(test, 8)])
+    result = {"ae_psnr": psnr(recon, test), "steps": float(steps)}
+    checkpoint.save(out, {"backbone": dataclasses.asdict(config), "result": result}, net.state_dict(),
+                    kind=checkpoint.BACKBONE_FORMAT)  # fmt: skip
+    return result
+
+
+def load_backbone(directory: str | Path) -> ConvBackbone:
+    config, weights, _ = checkpoint.load(directory, kind=checkpoint.BACKBONE_FORMAT)
+    net = ConvBackbone(ConvConfig(**config["backbone"]))
+    net.load_state_dict(weights)
+    return net.eval()
+
+
+def backbone_hash(directory: str | Path) -> str:
+    return hashlib.sha256((Path(directory) / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def pixel_episodes(
+    data: str | Path, backbone_dir: str | Path
+) -> tuple[ConvBackbone, list[np.ndarray], list[np.ndarray]]:
+    """(backbone, tokens per episode (T, N, C), timestamps), cached next to ``data``."""
+    net = load_backbone(backbone_dir)
+    cache = Path(str(data) + ".features") / f"{backbone_hash(backbone_dir)}.npz"
+    frames, stamps = episode_frames(data)
+    if cache.exists():
+        with np.load(cache) as f:
+            if len(f.files) == len(frames):
+                return net, [f[f"ep_{i}"] for i in range(len(frames))], stamps
+    tokens = []
+    with torch.inference_mode():
+        for ep in frames:
+            chunks = np.array_split(ep, max(1, len(ep) // 64))
+            tokens.append(torch.cat([net.encode(torch.from_numpy(c)) for c in chunks]).numpy())
+    cache.parent.mkdir(exist_ok=True)
+    tmp = cache.with_name(cache.stem + ".tmp.npz")
+    arrays: dict[str, np.ndarray] = {f"ep_{i}": t for i, t in enumerate(tokens)}
+    np.savez(tmp, **arrays)  # type: ignore[arg-type]
+    os.replace(tmp, cache)
+    return net, tokens, stamps
+
+
+class PixelBackboneRef:
+    """What a PT-Flow checkpoint records of its frozen image backbone: where it is and which
+    weights (a hash), so that loading finds the same one."""
+
+    def __init__(self, directory: str | Path) -> None:
+        self.directory = Path(directory)
+        self.net = load_backbone(directory)
+        self.hash = backbone_hash(directory)
+
+    @property
+    def tokens(self) -> tuple[int, int]:
+        return self.net.tokens
+
+    def state_dict(self) -> dict[str, object]:
+        return {"directory": str(self.directory.resolve()), "hash": self.hash}

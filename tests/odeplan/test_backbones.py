@@ -1,0 +1,60 @@
+"""Observation backbones: the state backbone, the convolutional autoencoder, feature caching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from odeplan import UsageError
+from odeplan.backbones.conv import ConvBackbone, ConvConfig, psnr, ssim
+from odeplan.backbones.state import StateBackbone
+
+
+def test_state_backbone_round_trip_and_errors():
+    obs = [{"a": np.random.default_rng(0).normal(3, 2, (50, 2)), "b": np.ones((50, 1))}]
+    bb = StateBackbone.fit(obs, ("a", "b"))
+    tokens = bb.encode(obs[0])
+    assert tokens.shape == (50, 1, 3)
+    assert abs(float(tokens[..., 0].mean())) < 1e-5 and abs(float(tokens[..., 0].std()) - 1) < 0.05
+    np.testing.assert_allclose(bb.decode(tokens), np.concatenate([obs[0]["a"], obs[0]["b"]], 1), atol=1e-5)
+    with pytest.raises(UsageError, match=r"keys \['c'\] missing"):
+        StateBackbone.fit(obs, ("a", "c"))
+
+
+def test_conv_backbone_shapes_and_input_check():
+    net = ConvBackbone(ConvConfig(image_size=16, channels=4, width=8))
+    images = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    tokens = net.encode(images)
+    assert tokens.shape == (3, 4, 4) and net.tokens == (4, 4)
+    assert net.decode(tokens).shape == (3, 16, 16, 3)
+    with pytest.raises(UsageError, match=r"images must be \(B, 16, 16, 3\)"):
+        net.encode(torch.zeros(1, 8, 8, 3, dtype=torch.uint8))
+    with pytest.raises(UsageError, match="multiple of 8"):
+        ConvConfig(image_size=20)
+
+
+def test_image_metrics():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+    assert psnr(a, a) > 90 and ssim(a, a) == pytest.approx(1.0)
+    noisy = np.clip(a.astype(int) + rng.integers(-20, 21, a.shape), 0, 255).astype(np.uint8)
+    assert 20 < psnr(noisy, a) < 40 and ssim(noisy, a) < ssim(a, a)
+
+
+def test_backbone_training_improves_reconstruction_and_features_are_cached(tmp_path):
+    from odeplan.backbones.train_conv import pixel_episodes, train_backbone
+    from sims.collect import collect
+
+    data = tmp_path / "reach.hdf5"
+    collect("reach", 3, data, image_size=16, progress=False)
+    config = ConvConfig(image_size=16, channels=8, width=16)
+    short = train_backbone(data, tmp_path / "bb0", config, steps=2, batch=16, progress=False)
+    longer = train_backbone(data, tmp_path / "bb", config, steps=150, batch=16, progress=False)
+    assert longer["ae_psnr"] > short["ae_psnr"] + 3
+    net, tokens, stamps = pixel_episodes(data, tmp_path / "bb")
+    assert len(tokens) == 3 and tokens[0].shape[1:] == (4, 8) and len(stamps[0]) == len(tokens[0])
+    cached = list((tmp_path / "reach.hdf5.features").glob("*.npz"))
+    assert len(cached) == 1
+    _, again, _ = pixel_episodes(data, tmp_path / "bb")  # read back from the cache
+    np.testing.assert_array_equal(again[1], tokens[1])
