@@ -51,7 +51,7 @@ class TrainConfig:
     velocity_decay_start: float = 0.8
     clip: float = 1.0
     horizon_s: float = 2.5
-    tau_max: float = 1.0
+    tau_max: float = 1.5  # covers 64 frames at 20 Hz (τ = 1.28): the horizon that is evaluated
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1000

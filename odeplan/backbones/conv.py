@@ -25,7 +25,7 @@ class ConvConfig:
 
     image_size: int = 64
     channels: int = 32
-    width: int = 64
+    width: int = 32  # 64 costs ~29 GMAC per batch of 64 on the CPU: seconds per step
 
     def __post_init__(self) -> None:
         if self.image_size % 8 or self.image_size < 16:

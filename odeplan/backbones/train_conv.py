@@ -37,7 +37,7 @@ def episode_frames(path: str | Path, key: str = IMAGE_KEY) -> tuple[list[np.ndar
 
 
 def train_backbone(
-    data: str | Path, out: str | Path, config: ConvConfig | None = None, steps: int = 3000, batch: int = 64,
+    data: str | Path, out: str | Path, config: ConvConfig | None = None, steps: int = 3000, batch: int = 32,
     lr: float = 1e-3, seed: int = 0, progress: bool = True,
 ) -> dict[str, float]:  # fmt: skip
     """Train on the frames of ``data`` (the last tenth of the episodes held out); returns the
@@ -61,7 +61,7 @@ def train_backbone(
         loss.backward()
         opt.step()
         if step % 50 == 0:
-            bar.set_postfix(loss=f"{float(loss):.4f}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
     net.eval()
     with torch.inference_mode():
         recon = np.concatenate([net.decode(net.encode(torch.from_numpy(c))).numpy() for c in np.array_split(test, 8)])

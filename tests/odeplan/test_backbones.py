@@ -52,7 +52,7 @@ def test_backbone_training_improves_reconstruction_and_features_are_cached(tmp_p
     short = train_backbone(data, tmp_path / "bb0", config, steps=2, batch=16, progress=False)
     longer = train_backbone(data, tmp_path / "bb", config, steps=150, batch=16, progress=False)
     assert longer["ae_psnr"] > short["ae_psnr"] + 3
-    net, tokens, stamps = pixel_episodes(data, tmp_path / "bb")
+    _, tokens, stamps = pixel_episodes(data, tmp_path / "bb")
     assert len(tokens) == 3 and tokens[0].shape[1:] == (4, 8) and len(stamps[0]) == len(tokens[0])
     cached = list((tmp_path / "reach.hdf5.features").glob("*.npz"))
     assert len(cached) == 1
