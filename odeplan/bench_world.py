@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
-from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
-from odeplan.train import TrainConfig, Trainer, state_episodes
+from odeplan.ptflow import LossConfig, ModelConfig
+from odeplan.train import TrainConfig, Trainer, sampler_for, state_episodes
 from odeplan.world import ODEWorld
 
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
@@ -67,7 +67,7 @@ def _train(
         LossConfig(**loss_kw),
         config,
         backbone,
-        TargetSampler(episodes, stamps, horizon_s=config.horizon_s, windows=config.windows),
+        sampler_for(config, episodes, stamps),
         out / name,
     )
     trainer.run(progress=progress)

@@ -124,8 +124,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from odeplan.bench_world import SIZES
     from odeplan.evaluate import prediction_errors, reconstruction_error
-    from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
-    from odeplan.train import TrainConfig, Trainer, state_episodes
+    from odeplan.ptflow import LossConfig, ModelConfig
+    from odeplan.train import TrainConfig, Trainer, sampler_for, state_episodes
     from odeplan.world import ODEWorld
 
     latent, depth, hidden, steps, batch, warmup = SIZES[args.size]
@@ -150,7 +150,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         LossConfig(jvp=args.jvp, stop_gradient=not args.no_stop_gradient),
         config,
         backbone,
-        TargetSampler(train_eps, train_ts, horizon_s=config.horizon_s, windows=config.windows),
+        sampler_for(config, train_eps, train_ts),
         Path(args.out),
     )
     if args.resume:

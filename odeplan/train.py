@@ -67,6 +67,13 @@ class TrainConfig:
             raise UsageError("lr and clip must be positive")
 
 
+def sampler_for(config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray]) -> TargetSampler:
+    """The target sampler that ``config`` describes (horizon, τ range, windows per episode)."""
+    return TargetSampler(
+        episodes, timestamps, horizon_s=config.horizon_s, tau_max=config.tau_max, windows=config.windows
+    )
+
+
 def schedules(config: TrainConfig) -> tuple[Any, Any]:
     """Learning-rate multipliers by step: (encoder/decoder, velocity field)."""
 

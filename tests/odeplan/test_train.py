@@ -10,8 +10,8 @@ import torch
 
 from odeplan.backbones.state import StateBackbone
 from odeplan.checkpoint import CheckpointError
-from odeplan.ptflow import LossConfig, ModelConfig, TargetSampler
-from odeplan.train import TrainConfig, Trainer, schedules
+from odeplan.ptflow import LossConfig, ModelConfig
+from odeplan.train import TrainConfig, Trainer, sampler_for, schedules
 from odeplan.world import ODEWorld
 
 
@@ -37,7 +37,7 @@ def make_trainer(tmp_path, steps=6, **train) -> Trainer:
         LossConfig(),
         config,
         backbone,
-        TargetSampler(episodes, stamps, horizon_s=config.horizon_s, windows=config.windows),
+        sampler_for(config, episodes, stamps),
         tmp_path,
     )
 
@@ -82,9 +82,9 @@ def test_checkpoint_of_another_format_version_names_both(tmp_path):
 
 def test_first_order_target_scale_stays_bounded_over_training(tmp_path):
     """The LayerNorm on z bounds E‖ż‖² / Var(z): it must not run away as f_dyn trains."""
-    trainer = make_trainer(tmp_path, steps=300, lr=3e-3)
+    trainer = make_trainer(tmp_path, steps=300, lr=3e-3, tau_max=1.0)  # offsets inside the 2 s episodes
     ratios = []
     while trainer.step < trainer.config.steps:
         ratios.append(trainer.train_step()["zdot_over_zvar"])
     early, late = np.median(ratios[20:60]), np.median(ratios[-40:])
-    assert late < 5 * early and max(ratios) < 1e3, (early, late, max(ratios))
+    assert late < 5 * early and late < 1.0 and max(ratios) < 1e3, (early, late, max(ratios))
