@@ -211,6 +211,41 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_predict(args: argparse.Namespace) -> int:
+    import torch
+
+    from odeplan.backbones.state import StateBackbone
+    from odeplan.data import EpisodeReader
+    from odeplan.predict import plot_latents, plot_states, predicted_tokens, write_video
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.checkpoint)
+    out = Path(args.out)
+    episodes = list(EpisodeReader(args.data).episodes())
+    if not 0 <= args.episode < len(episodes):
+        raise UsageError(f"episode {args.episode} out of range; the file has {len(episodes)}")
+    stamps = [e.timestamps for e in episodes]
+    pixels = not isinstance(world.backbone, StateBackbone)
+    with torch.inference_mode():
+        if pixels:
+            tokens = [world.backbone.encode(torch.from_numpy(e.obs["agentview_rgb"])).numpy() for e in episodes]
+        else:
+            tokens = [world.backbone.encode(e.obs).numpy() for e in episodes]
+    states, ts = tokens[args.episode], stamps[args.episode]
+    pred, nearest = predicted_tokens(world, states, ts, args.anchor, args.frames, args.fps, args.backward)
+    if pixels:
+        with torch.inference_mode():
+            decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
+        real = episodes[args.episode].obs["agentview_rgb"][nearest]
+        first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
+    else:
+        first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
+    shown = range(min(len(tokens), 6))
+    second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
+    print(f"wrote {first}\nwrote {second}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 
@@ -263,6 +298,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("predict", help="video / plots of a trained model's predictions for one episode")
+    p.add_argument("--checkpoint", required=True, help="a run's checkpoint folder")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--anchor", type=int, default=0, help="frame predicted from")
+    p.add_argument("--frames", type=_positive_int, default=64, help="frames to predict")
+    p.add_argument("--fps", type=_rate, default=20.0, help="prediction rate [Hz] (any; not only the recorded)")
+    p.add_argument("--backward", action="store_true", help="predict backward in time from the anchor")
+    p.add_argument("--gif", action="store_true", help="a gif instead of an mp4")
+    p.add_argument("--out", default="runs/predict")
+    p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("train-backbone", help="train the convolutional image backbone on episode frames")
     p.add_argument("--data", required=True)

@@ -57,3 +57,30 @@ def test_bad_arguments_name_the_value_and_the_choices(argv, message, capsys):
         main(argv)
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
+    from odeplan.backbones.conv import ConvConfig
+    from odeplan.backbones.train_conv import train_backbone
+    from sims.collect import collect
+
+    data = tmp_path / "reach.hdf5"
+    collect("reach", 4, data, image_size=16, progress=False)
+    run = tmp_path / "state"
+    assert main(["train", "--data", str(data), "--out", str(run), "--size", "ci", "--steps", "20", "--quiet"]) == 0
+    assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "10",
+                 "--out", str(tmp_path / "p_state")]) == 0  # fmt: skip
+    assert (tmp_path / "p_state" / "states.png").stat().st_size > 1000
+    assert (tmp_path / "p_state" / "latents.png").stat().st_size > 1000
+    train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
+    run = tmp_path / "pixels"
+    argv = ["train", "--data", str(data), "--out", str(run), "--obs", "pixels", "--backbone", str(tmp_path / "conv")]
+    assert main([*argv, "--size", "ci", "--steps", "20", "--quiet"]) == 0
+    result = json.loads((run / "eval.json").read_text())
+    assert {"psnr_16", "ssim_64", "dyn_recon_psnr", "ae_psnr", "copy_psnr_16"} <= result.keys()
+    assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "8", "--backward",
+                 "--gif", "--out", str(tmp_path / "p_px")]) == 0  # fmt: skip
+    assert (tmp_path / "p_px" / "predict.gif").stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(data), "--out", str(run), "--obs", "video"])
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "x"), "--obs", "pixels", "--quiet"]) == 2
