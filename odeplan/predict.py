@@ -108,7 +108,7 @@ def plot_latents(path: str | Path, world: ODEWorld, episodes: list[np.ndarray], 
             rec = world.model.encode(torch.from_numpy(states), s_0.expand(len(states), -1, -1)).flatten(1).numpy()
             taus = torch.from_numpy(((ts - ts[0]) / world.horizon_s).astype(np.float32))
             z = world.latents(s_0, goal, taus)[:, 0]
-            z_0, c = world.model.encode(s_0, s_0), world.model.encode(goal, s_0)
+            z_0, c = world.model.encode(s_0, s_0), world.model.encode_goal(goal, s_0)
             v = world.model.velocity(z, taus, z_0.expand(len(z), -1, -1), c.expand(len(z), -1, -1))
             encoded.append(rec)
             integrated.append(z.flatten(1).numpy())

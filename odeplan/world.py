@@ -72,7 +72,7 @@ class ODEWorld:
         self.model.check_tokens(goal, "goal")
         with torch.inference_mode():
             z_0 = self.model.encode(s_0, s_0)
-            c = self.model.encode(goal, s_0)
+            c = self.model.encode_goal(goal, s_0)
             if self.objective == "discrete":
                 return self._discrete(z_0, c, taus)
             dense = self.method in ("euler", "midpoint", "rk4")
@@ -106,7 +106,7 @@ class ODEWorld:
         with torch.inference_mode():
             for _ in range(steps):
                 z_0 = self.model.encode(s, s)
-                c = self.model.encode(goal, s)
+                c = self.model.encode_goal(goal, s)
                 if self.objective == "discrete":
                     z = self._discrete(z_0, c, torch.tensor([0.0, dtau]))[-1]
                 else:

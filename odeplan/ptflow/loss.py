@@ -73,7 +73,7 @@ def ptflow_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch
     z_t, z_dot = latent_velocity(model, batch.s_t, batch.s_dot, batch.s_0, config)
     target = z_dot.detach() if config.stop_gradient else z_dot
     z_0 = model.encode(batch.s_0, batch.s_0)
-    c = model.encode(batch.goal, batch.s_0)
+    c = model.encode_goal(batch.goal, batch.s_0)
     rec = F.mse_loss(model.decode(z_t, batch.s_0), batch.s_t)
     vel = F.mse_loss(model.velocity(z_t, batch.tau, z_0, c), target)
     loss = config.rec_weight * rec + config.velocity_weight * vel
@@ -91,7 +91,7 @@ def latent_matching_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tu
         model.check_tokens(getattr(batch, name), name)
     z_t = model.encode(batch.s_t, batch.s_0)
     z_0 = model.encode(batch.s_0, batch.s_0)
-    c = model.encode(batch.goal, batch.s_0)
+    c = model.encode_goal(batch.goal, batch.s_0)
     target = model.encode(batch.s_ahead, batch.s_0)
     target = target.detach() if config.stop_gradient else target
     if config.objective == "discrete":

@@ -188,6 +188,12 @@ class PTFlow(nn.Module):
         """z = f_dyn(s_t; s_0): (B, K, D)."""
         return self.encoder(s_t, s_0)
 
+    def encode_goal(self, goal: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        """The goal condition c (B, K, D). A goal observation is encoded like a state,
+        f_dyn(s_goal; s_0); other goal kinds (a language instruction, say) plug in by
+        overriding this method with an encoder that returns the same shape."""
+        return self.encoder(goal, s_0)
+
     def decode(self, z: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
         """ŝ = g_dyn(z; s_0): (B, N, C)."""
         return self.decoder(z, s_0)
