@@ -22,9 +22,7 @@ import scipy.sparse as sp
 
 from controllers.arm import Arm, ArmState, is_finite
 from controllers.limits import PositionLimit
-from controllers.solvers import Solution
-
-_OSQP_OK = (1, 2)  # OSQP_SOLVED, OSQP_SOLVED_INACCURATE
+from controllers.solvers import OSQP_OK, Solution
 
 
 class FusedOsqpTracking:
@@ -137,7 +135,7 @@ class FusedOsqpTracking:
             return Solution(np.full(self.n, np.nan), False, f"error: {err}", 0, time.perf_counter() - start)
         info = s.info
         x = np.array(s.solution.x)
-        ok = info.status_val in _OSQP_OK and is_finite(x)
+        ok = info.status_val in OSQP_OK and is_finite(x)
         if not ok:
             x = np.full(self.n, np.nan)
             self._setup()

@@ -48,7 +48,7 @@ class Solver(ABC):
         """Forget any warm start (for example after a jump in the state)."""
 
 
-_OSQP_OK = (1, 2)  # OSQP_SOLVED, OSQP_SOLVED_INACCURATE
+OSQP_OK = (1, 2)  # OSQP_SOLVED, OSQP_SOLVED_INACCURATE
 
 
 @dataclass(frozen=True)
@@ -142,7 +142,7 @@ class OsqpSolver(Solver):
         info = self._solver.info
         status = str(info.status)
         x = np.array(self._solver.solution.x, dtype=float)
-        ok = info.status_val in _OSQP_OK and bool(np.isfinite(x.sum()))
+        ok = info.status_val in OSQP_OK and bool(np.isfinite(x.sum()))
         if not ok:
             x = np.full(n, np.nan)
         if not ok:  # do not warm-start from a failed iterate

@@ -11,6 +11,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
+sys.path.insert(0, str(Path(__file__).parent))
+from test_train import make_trainer
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -26,7 +29,7 @@ def test_two_processes_keep_identical_weights(tmp_path):
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     a, b = load_file(str(tmp_path / "rank0.safetensors")), load_file(str(tmp_path / "rank1.safetensors"))
-    initial = __import__("test_train").make_trainer(tmp_path / "fresh", steps=5).model.state_dict()
+    initial = make_trainer(tmp_path / "fresh", steps=5).model.state_dict()
     moved = False
     for name in a:
         assert torch.equal(a[name], b[name]), name
