@@ -29,6 +29,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {value}")
+    return value
+
+
 def _image_size(text: str) -> int:
     value = int(text)
     if value != 0 and not 16 <= value <= 1024:
@@ -96,6 +106,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what == "world-model":
         return _bench_world(args)
+    if args.what == "replan":
+        return _bench_replan(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -144,7 +156,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     held_out = max(1, len(episodes) // 10)
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
-    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=args.seed)
+    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=args.seed, lr=args.lr)
     trainer = Trainer(
         ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
         LossConfig(jvp=args.jvp, stop_gradient=not args.no_stop_gradient),
@@ -170,6 +182,36 @@ def cmd_train(args: argparse.Namespace) -> int:
     unit = "feature MSE" if frames else "normalised state MSE"
     print(table(rows, [f"held-out metric ({unit}; PSNR in dB)", "value"]))
     write_json(args.json or str(Path(args.out) / "eval.json"), {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
+def _bench_replan(args: argparse.Namespace) -> int:
+    from odeplan.bench_replan import bench_replan
+    from sims.closed_loop import run
+
+    quick = args.size == "ci"
+    result = bench_replan(
+        latents=(64,) if quick else (32, 64, 128), solver_steps=(1, 5) if quick else (1, 2, 5),
+        repeats=10 if quick else 50, progress=not args.quiet,
+    )  # fmt: skip
+    rows = [
+        [r["obs"], r["latent_dim"], r["solver_steps"], r["batch"], r["encode_ms_p50"], r["integrate_ms_p50"],
+         r["decode_ms_p50"], r["inverse_dynamics_ms_p50"], r["replan_ms_p50"], r["replan_ms_p99"],
+         r["replans_per_s"], r["discrete_replan_ms_p50"], r["discrete_over_ode"]]
+        for r in result["rows"]
+    ]  # fmt: skip
+    print(table(rows, ["obs", "latent", "RK4 steps", "batch", "encode ms", "integrate ms", "decode ms", "IDM ms",
+                       "replan p50 ms", "p99 ms", "replans/s", "discrete p50 ms", "discrete/ODE"]))  # fmt: skip
+    import torch
+
+    torch.set_num_threads(1)
+    loop = run(args.task or "push", "planner", episodes=2 if quick else 5, checkpoint=args.checkpoint,
+               progress=not args.quiet)  # fmt: skip
+    result["realtime_factor"] = loop["realtime_factor"]
+    result["closed_loop"] = {k: v for k, v in loop.items() if k != "episodes_detail"}
+    print(f"closed loop ({loop['obs']} planner, {loop['task']}): real-time factor {loop['realtime_factor']:.2f}, "
+          f"replan p50 {loop['replan_ms_p50']:.2f} ms, missed deadlines {loop['missed_deadlines']}")  # fmt: skip
+    write_json(args.json, result)
     return 0
 
 
@@ -246,10 +288,89 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from odeplan.backbones.state import StateBackbone
+    from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.checkpoint, args.method, args.step)
+    pixels = not isinstance(world.backbone, StateBackbone)
+    frames: list[Any] = []
+    if pixels:
+        from odeplan.backbones.train_conv import episode_frames, pixel_episodes
+
+        _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint))
+        frames = episode_frames(args.data)[0]
+    else:
+        from odeplan.data import EpisodeReader
+
+        eps = list(EpisodeReader(args.data).episodes())
+        episodes = [world.backbone.encode(e.obs).numpy() for e in eps]
+        stamps = [e.timestamps for e in eps]
+    held = len(episodes) if args.all else max(1, len(episodes) // 10)
+    test_eps, test_ts = episodes[-held:], stamps[-held:]
+    errors = prediction_errors(world, test_eps, test_ts)
+    result: dict[str, float] = {
+        "mse_16": errors["model_16"], "mse_64": errors["model_64"],
+        "copy_mse_16": errors["copy_16"], "copy_mse_64": errors["copy_64"],
+        "linear_mse_16": errors["linear_16"], "linear_mse_64": errors["linear_64"],
+        "dyn_recon_mse": reconstruction_error(world, test_eps),
+        **latent_ranks(world, test_eps),
+        "ms_per_frame": rollout_ms(world, world.model.config.tokens) / 64,
+        "episodes": float(held),
+    }  # fmt: skip
+    if world.objective != "discrete":
+        result.update(backward_error(world, test_eps))
+    if frames:
+        from odeplan.evaluate import pixel_scores
+
+        result.update(pixel_scores(world, frames[-held:], test_eps, test_ts))
+    unit = "feature MSE" if pixels else "normalised state MSE"
+    print(table([[k, v] for k, v in result.items()], [f"held-out metric ({unit}; PSNR in dB)", "value"]))
+    write_json(args.json, {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
+def world_backbone_dir(checkpoint_dir: str) -> str:
+    import json
+
+    config = json.loads((Path(checkpoint_dir) / "config.json").read_text())
+    return str(config["backbone"]["directory"])
+
+
+def cmd_train_idm(args: argparse.Namespace) -> int:
+    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.world)
+    config = IDMConfig(mode=args.mode, hidden=args.hidden)
+    train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
+    result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
+    print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
+    write_json(args.json, result)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from sims.closed_loop import run
+
+    summary = run(
+        args.task, args.policy, args.episodes, args.seed, args.checkpoint, args.mode, args.video,
+        progress=not args.quiet,
+    )  # fmt: skip
+    print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
+    write_json(args.json, summary)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 
-    summary = run_demo(args.task, args.episodes, video=args.video, seed=args.seed, progress=not args.quiet)
+    summary = run_demo(
+        args.task, args.episodes, video=args.video, seed=args.seed, checkpoint=args.checkpoint, progress=not args.quiet
+    )
     print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
     write_json(args.json, summary)
     return 0
@@ -270,14 +391,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts")
-    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model"))
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan")
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan"))
     p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
     p.add_argument("--steps", type=_positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=_positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
     p.add_argument("--seeds", type=_positive_int, default=100, help="experts: seeds per task")
-    p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget")
+    p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget; replan: grid")
+    p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
     p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
     p.add_argument("--out", default=None, help="world-model: run folder")
     p.add_argument("--json", default=None, help="write the figures as JSON")
@@ -291,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", default=None, help="pixels: the image backbone (odeplan train-backbone)")
     p.add_argument("--size", choices=("ci", "default"), default="default")
     p.add_argument("--steps", type=_positive_int, default=None, help="override the size's step count")
+    p.add_argument("--lr", type=_positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")
     p.add_argument("--seed", type=int, default=0)
@@ -320,10 +443,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train_backbone)
 
+    p = sub.add_parser("eval", help="score a trained world model on held-out episodes (markdown table, JSON)")
+    p.add_argument("--checkpoint", required=True, help="a run's checkpoint folder")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations; the last tenth is held out")
+    p.add_argument("--all", action="store_true", help="score every episode of the file (a file not trained on)")
+    p.add_argument("--method", choices=("euler", "midpoint", "rk4", "dopri5"), default="rk4")
+    p.add_argument("--step", type=_positive_float, default=0.05, help="solver step in τ")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("train-idm", help="train the inverse-dynamics head (or the BC baseline) on a world model")
+    p.add_argument("--world", required=True, help="the world model's checkpoint folder (kept frozen)")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations with goals")
+    p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity", "bc"), default="sequential")
+    p.add_argument("--steps", type=_positive_int, default=4000)
+    p.add_argument("--hidden", type=_positive_int, default=256)
+    p.add_argument("--lr", type=_positive_float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_idm)
+
+    p = sub.add_parser("run", help="closed-loop episodes: planner, baselines or the expert, with figures")
+    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--policy", choices=("planner", "bc", "expert", "open-loop"), default="planner")
+    p.add_argument("--episodes", type=_positive_int, default=50)
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")
+    p.add_argument("--checkpoint", default=None, help="folder with world/, idm-<mode>/, bc/ (default: shipped)")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
+    p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_run)
+
     p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
     p.add_argument("--task", choices=TASK_CHOICES, default="push")
     p.add_argument("--episodes", type=_positive_int, default=3)
     p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-sequential/ (default: shipped)")
     p.add_argument("--video", default="runs/demo.mp4")
     p.add_argument("--json", default="runs/demo.json")
     p.add_argument("--quiet", action="store_true")

@@ -7,10 +7,12 @@ integrates dz/dτ = v_θ(z, τ; z_0, c) with an ODE solver to every τ of a grid
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from odeplan import checkpoint
@@ -65,6 +67,23 @@ class ODEWorld:
         objective = config["loss"].get("objective", "first_order")
         frame_tau = float(config.get("frame_s", 0.05)) / horizon
         return ODEWorld(model, backbone, horizon, method, step, objective, frame_tau)
+
+    def tokens(self, observation: Mapping[str, np.ndarray]) -> torch.Tensor:
+        """Feature tokens (B, N, C) of observations with a leading batch (or time) axis, or of
+        a single observation (B = 1)."""
+        if isinstance(self.backbone, StateBackbone):
+            s = self.backbone.encode(observation)
+            return s.unsqueeze(0) if s.ndim == 2 else s
+        key = "agentview_rgb"
+        if key not in observation:
+            raise UsageError(
+                f"this world model reads images: the observation lacks {key!r} (keys: {sorted(observation)})"
+            )
+        images = torch.from_numpy(np.ascontiguousarray(observation[key]))
+        if images.ndim == 3:
+            images = images.unsqueeze(0)
+        with torch.inference_mode():
+            return self.backbone.encode(images)
 
     def latents(self, s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
         """z at every τ: (T, B, K, D)."""

@@ -1,0 +1,134 @@
+"""``odeplan bench replan``: how fast a plan is made, stage by stage.
+
+One replan = encode the observation and goal (image backbone for pixels, then
+f_dyn), integrate the latent field to the head's subgoals, and run the
+inverse-dynamics head; ``decode`` (g_dyn, and g_obs for pixels) is timed too but
+is only needed for pictures of the plan. Timed on one CPU thread, at batch 1 and
+batch 64, for several latent sizes and solver step counts; the same models are
+also rolled out with the discrete next-step predictor to the same horizon (one
+step per 20 Hz frame) in the same run. Timing does not depend on the weights,
+so the models here are freshly initialised at the sizes of the trained ones.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from odeplan.backbones.conv import ConvBackbone, ConvConfig
+from odeplan.backbones.state import StateBackbone
+from odeplan.idm import TARGET_DIM, IDMConfig, InverseDynamics
+from odeplan.planner import Planner, PlannerConfig
+from odeplan.ptflow import ModelConfig, PTFlow
+from odeplan.world import ODEWorld
+
+STATE_DIM = 18  # joint positions, fingers, gripper position, object state of the Panda tasks
+HORIZON_S = 2.5
+FRAME_S = 0.05
+
+
+def _world(obs: str, latent: int, objective: str = "first_order") -> ODEWorld:
+    backbone: Any
+    if obs == "pixels":
+        backbone = ConvBackbone(ConvConfig(image_size=64)).eval()
+    else:
+        backbone = StateBackbone([f"x{i}" for i in range(1)], np.zeros(STATE_DIM), np.ones(STATE_DIM))
+    model = PTFlow(ModelConfig(tokens=backbone.tokens, latent_dim=latent)).eval()
+    return ODEWorld(model, backbone, HORIZON_S, objective=objective, frame_tau=FRAME_S / HORIZON_S)
+
+
+def _planner(world: ODEWorld, steps: int, mode: str = "sequential") -> Planner:
+    config = IDMConfig(mode=mode)
+    latent = world.model.config.latent_tokens * world.model.config.latent_dim
+    in_dim = latent * (1 + config.subgoals) + 9
+    out = (config.subgoals + 1, TARGET_DIM)
+    stats = {
+        "in_mean": np.zeros(in_dim), "in_std": np.ones(in_dim), "out_mean": np.zeros(out), "out_std": np.ones(out),
+        "proprio_mean": np.zeros(9), "proprio_std": np.ones(9),
+    }  # fmt: skip
+    horizon_tau = config.spacing * config.subgoals
+    return Planner(world, InverseDynamics(config, in_dim, stats).eval(), PlannerConfig(step=horizon_tau / steps))
+
+
+def _observation(obs: str, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {
+        "joint_states": rng.normal(size=(batch, 7)),
+        "gripper_states": rng.normal(size=(batch, 2)),
+    }
+    if obs == "pixels":
+        out["agentview_rgb"] = rng.integers(0, 255, (batch, 64, 64, 3), dtype=np.uint8)
+    else:
+        out["x0"] = rng.normal(size=(batch, STATE_DIM)).astype(np.float32)
+    return out
+
+
+def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: bool = False) -> dict[str, float]:
+    """Median and p99 [ms] of each stage over ``repeats`` plans."""
+    rng = np.random.default_rng(0)
+    observation = _observation(obs, batch, rng)
+    goal = _observation(obs, batch, rng)
+    planner.config = PlannerConfig(step=planner.config.step, decode=decode)
+    stages: dict[str, list[float]] = {}
+    for k in range(repeats + 3):
+        plan = planner.plan(observation, goal)
+        if k >= 3:  # warm-up
+            for name, ms in plan.timing_ms.items():
+                stages.setdefault(name, []).append(ms)
+    if decode and obs == "pixels":  # decoded tokens to pixels, as a video of the plan would
+        images = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            with torch.inference_mode():
+                assert plan.decoded is not None
+                planner.world.backbone.decode(plan.decoded.flatten(0, 1))
+            images.append((time.perf_counter() - start) * 1e3)
+        stages["decode"] = [a + b for a, b in zip(stages["decode"], images, strict=False)]
+    out = {f"{name}_ms_p50": float(np.median(v)) for name, v in stages.items()}
+    out["replan_ms_p50"] = out.pop("total_ms_p50")
+    out["replan_ms_p99"] = float(np.percentile(stages["total"], 99))
+    return out
+
+
+def bench_replan(
+    latents: tuple[int, ...] = (32, 64, 128), solver_steps: tuple[int, ...] = (1, 2, 5),
+    batches: tuple[int, ...] = (1, 64), obs_kinds: tuple[str, ...] = ("pixels", "state"), repeats: int = 50,
+    progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Rows of figures per (obs, latent, steps, batch) and the headline keys at the default size
+    (pixels, latent 64, 5 RK4 steps, batch 1)."""
+    from tqdm import tqdm
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows = []
+    try:
+        grid = [(o, d, n, b) for o in obs_kinds for d in latents for n in solver_steps for b in batches]
+        for obs, latent, steps, batch in tqdm(grid, desc="bench replan", disable=not progress):
+            torch.manual_seed(0)
+            world = _world(obs, latent)
+            ode = time_planner(_planner(world, steps), obs, batch, repeats if batch == 1 else max(5, repeats // 5))
+            discrete_world = ODEWorld(world.model, world.backbone, HORIZON_S, objective="discrete",
+                                      frame_tau=FRAME_S / HORIZON_S)  # fmt: skip
+            disc = time_planner(_planner(discrete_world, steps), obs, batch, repeats if batch == 1 else 5)
+            rows.append({
+                "obs": obs, "latent_dim": latent, "solver_steps": steps, "batch": batch,
+                **ode, "discrete_replan_ms_p50": disc["replan_ms_p50"],
+                "discrete_over_ode": disc["replan_ms_p50"] / ode["replan_ms_p50"],
+                "replans_per_s": 1e3 * batch / ode["replan_ms_p50"],
+            })  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    head = next(
+        (r for r in rows if (r["obs"], r["latent_dim"], r["solver_steps"], r["batch"]) == ("pixels", 64, 5, 1)),
+        rows[0],
+    )
+    return {
+        "replan_ms_p50": head["replan_ms_p50"],
+        "replan_ms_p99": head["replan_ms_p99"],
+        "discrete_over_ode": head["discrete_over_ode"],
+        "headline": {k: head[k] for k in ("obs", "latent_dim", "solver_steps", "batch")},
+        "rows": rows,
+    }

@@ -1,0 +1,277 @@
+"""The inverse-dynamics head: from a latent plan to proprioceptive targets.
+
+It maps the current latent z_t, the plan and the measured proprioception to the
+targets (7 joint positions [rad] and the gripper opening [m]) at the τ grid
+``taus = [0, Δ, 2Δ, …, nΔ]`` ahead of the observation, which the planner serves
+interpolated in time. The way the plan enters is the mode (the paper's three, and
+the behaviour-cloning baseline that does without the world model):
+
+- ``sequential``: the subgoal latents ẑ at τ_i = Δ·i, i = 1…n (n = 5, Δ = 0.05);
+- ``single``: one subgoal latent at τ = 0.25;
+- ``velocity``: v_θ(z_t, 0; z_t, c), the field at the current state;
+- ``bc``: no world model: the observation's and the goal's feature tokens.
+
+The network is an MLP on the concatenated inputs; its labels are the recorded
+targets at the grid's times (held after the episode's end), joint targets taken
+relative to the current joint positions, all standardised on the training set.
+It is trained with the world model frozen, on the plans the world model itself
+makes from every frame of the demonstrations, so it learns to read the plans it
+will be given in closed loop.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from odeplan import checkpoint
+from odeplan.exceptions import UsageError
+from odeplan.world import ODEWorld
+
+MODES = ("sequential", "single", "velocity", "bc")
+IDM_FORMAT = "odeplan.idm"
+PROPRIO_KEYS = ("joint_states", "gripper_states")
+TARGET_DIM = 8  # 7 joint positions [rad] and the gripper opening [m]
+
+
+@dataclass(frozen=True)
+class IDMConfig:
+    """mode (see the module docstring); subgoals n and their spacing Δ in τ; single_tau
+    for the single-subgoal mode; the MLP's hidden width and depth."""
+
+    mode: str = "sequential"
+    subgoals: int = 5
+    spacing: float = 0.05
+    single_tau: float = 0.25
+    hidden: int = 256
+    depth: int = 3
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise UsageError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.subgoals < 1 or self.spacing <= 0 or self.single_tau <= 0:
+            raise UsageError("subgoals must be ≥ 1 and spacing, single_tau positive")
+        if self.hidden < 1 or self.depth < 1:
+            raise UsageError("hidden and depth must be ≥ 1")
+
+    @property
+    def taus(self) -> np.ndarray:
+        """τ of the targets ahead of the observation: (n + 1,)."""
+        return self.spacing * np.arange(self.subgoals + 1)
+
+
+@dataclass(frozen=True)
+class IDMTrainConfig:
+    steps: int = 4000
+    batch: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    proprio_noise: float = 0.02  # [std of the standardised proprioception] against closed-loop drift
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch < 1 or self.lr <= 0 or self.proprio_noise < 0:
+            raise UsageError("steps and batch must be ≥ 1, lr positive, proprio_noise ≥ 0")
+
+
+class InverseDynamics(nn.Module):
+    """inputs (B, F) → standardised targets (B, n + 1, 8); ``targets`` undoes the scaling."""
+
+    in_mean: torch.Tensor
+    in_std: torch.Tensor
+    out_mean: torch.Tensor
+    out_std: torch.Tensor
+    proprio_mean: torch.Tensor
+    proprio_std: torch.Tensor
+
+    def __init__(self, config: IDMConfig, in_dim: int, stats: Mapping[str, np.ndarray | list[float]]) -> None:
+        super().__init__()
+        self.config, self.in_dim = config, int(in_dim)
+        out = TARGET_DIM * (config.subgoals + 1)
+        layers: list[nn.Module] = []
+        width = in_dim
+        for _ in range(config.depth):
+            layers += [nn.Linear(width, config.hidden), nn.GELU()]
+            width = config.hidden
+        layers.append(nn.Linear(width, out))
+        self.net = nn.Sequential(*layers)
+        for name in ("in_mean", "in_std", "out_mean", "out_std", "proprio_mean", "proprio_std"):
+            self.register_buffer(name, torch.as_tensor(np.asarray(stats[name]), dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.net((x - self.in_mean) / self.in_std)
+        return y.view(x.shape[0], self.config.subgoals + 1, TARGET_DIM)
+
+    def targets(self, x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Targets in physical units (B, n + 1, 8); ``q`` (B, 7) the current joint positions."""
+        y = self.forward(x) * self.out_std + self.out_mean
+        return torch.cat([y[..., :7] + q.unsqueeze(1), y[..., 7:]], dim=-1)
+
+    def stats(self) -> dict[str, list[float]]:
+        names = ("in_mean", "in_std", "out_mean", "out_std", "proprio_mean", "proprio_std")
+        return {n: getattr(self, n).tolist() for n in names}
+
+
+def proprio(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The proprioception the head sees: joint positions and finger positions, (..., 9)."""
+    missing = [k for k in PROPRIO_KEYS if k not in obs]
+    if missing:
+        raise UsageError(f"observation lacks {missing}; the inverse-dynamics head needs {list(PROPRIO_KEYS)}")
+    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=-1)
+
+
+def plan_features(
+    world: ODEWorld, config: IDMConfig, s: torch.Tensor, goal: torch.Tensor, shift: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(world-model features (B, F), the latents used (B, L, K, D)) for anchors ``s`` (B, N, C).
+
+    ``shift`` [τ] moves the whole grid ahead (latency compensation): the "current"
+    latent is then the one integrated to τ = shift."""
+    model = world.model
+    with torch.inference_mode():
+        if config.mode == "bc":
+            feats = torch.cat([s.flatten(1), goal.flatten(1)], dim=1)
+            return feats, torch.empty(s.shape[0], 0, 1, 1)
+        if config.mode == "velocity":
+            z_0 = model.encode(s, s)
+            c = model.encode_goal(goal, s)
+            zero = torch.zeros(s.shape[0])
+            z = z_0
+            if shift > 0:
+                z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1]
+            v = model.velocity(z, zero + shift, z_0, c)
+            return torch.cat([z.flatten(1), v.flatten(1)], dim=1), z.unsqueeze(1)
+        taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
+        grid = torch.tensor([0.0, *(shift + taus)], dtype=torch.float32)
+        if shift > 0:
+            grid = torch.tensor([0.0, shift, *(shift + taus)], dtype=torch.float32)
+        z = world.latents(s, goal, grid)  # (L, B, K, D)
+        if shift > 0:
+            z = z[1:]
+        z = z.transpose(0, 1)
+        return z.flatten(1), z
+
+
+def labels(actions: np.ndarray, timestamps: np.ndarray, q: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
+    """Recorded targets at t + offsets for every frame t, joint part relative to q_t: (T, L, 8)."""
+    t = timestamps[:, None] + offsets_s[None, :]
+    out = np.stack([np.interp(t, timestamps, actions[:, d]) for d in range(actions.shape[1])], axis=-1)
+    out[..., :7] -= q[:, None, :7]
+    return out.astype(np.float32)
+
+
+def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress: bool = True) -> dict[str, np.ndarray]:
+    """Inputs, labels and current joint positions of every frame of every episode in ``path``."""
+    from odeplan.data import EpisodeReader
+
+    reader = EpisodeReader(path)
+    xs, ys, ps = [], [], []
+    for episode in tqdm(reader.episodes(), total=len(reader), desc="plans", disable=not progress):
+        if not episode.goal:
+            raise UsageError(f"{path}: episode {episode.seed} has no goal observation; record goals to train a head")
+        s = world.tokens(episode.obs)
+        g = world.tokens({k: v[None] for k, v in episode.goal.items()})
+        feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
+        p = proprio(episode.obs)
+        xs.append(np.concatenate([feats.numpy(), p], axis=1))
+        ps.append(p)
+        ys.append(labels(episode.actions, episode.timestamps, p, config.taus * world.horizon_s))
+    return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps)}
+
+
+def train_idm(
+    world: ODEWorld,
+    world_dir: str | Path,
+    data: str | Path,
+    out: str | Path,
+    config: IDMConfig,
+    train: IDMTrainConfig,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Train a head on ``data`` with ``world`` frozen; writes ``<out>/checkpoint`` and ``<out>/log.csv``."""
+    out = Path(out)
+    dataset = build_dataset(world, config, data, progress)
+    x, y = torch.from_numpy(dataset["x"]), torch.from_numpy(dataset["y"])
+    n_proprio = dataset["proprio"].shape[1]
+    stats = {
+        "in_mean": x.mean(0).numpy(),
+        "in_std": x.std(0).clamp_min(1e-3).numpy(),
+        "out_mean": y.mean(0).numpy(),
+        "out_std": y.std(0).clamp_min(1e-3).numpy(),
+        "proprio_mean": dataset["proprio"].mean(0),
+        "proprio_std": np.maximum(dataset["proprio"].std(0), 1e-3),
+    }
+    torch.manual_seed(train.seed)
+    net = InverseDynamics(config, x.shape[1], stats)
+    target = (y - net.out_mean) / net.out_std
+    held = torch.zeros(len(x), dtype=torch.bool)
+    held[torch.randperm(len(x))[: max(1, len(x) // 20)]] = True
+    xt, yt, xv, yv = x[~held], target[~held], x[held], target[held]
+    opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=0.05)
+    noise = torch.zeros(x.shape[1])
+    noise[-n_proprio:] = train.proprio_noise * net.in_std[-n_proprio:]
+    gen = torch.Generator().manual_seed(train.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    rows = []
+    loss = torch.tensor(0.0)
+    for step in tqdm(range(1, train.steps + 1), desc=f"train-idm {config.mode}", disable=not progress):
+        idx = torch.randint(len(xt), (train.batch,), generator=gen)
+        xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen)
+        loss = nn.functional.mse_loss(net(xb), yt[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == train.steps:
+            with torch.no_grad():
+                val = float(nn.functional.mse_loss(net(xv), yv))
+            rows.append({"step": step, "loss": loss.item(), "val": val, "seconds": time.perf_counter() - start})
+    with (out / "log.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["step", "loss", "val", "seconds"])
+        writer.writeheader()
+        writer.writerows(rows)
+    save_idm(net, out / "checkpoint", world_dir, train)
+    return {"train_loss": loss.item(), "val_loss": rows[-1]["val"], "samples": float(len(x))}
+
+
+def save_idm(net: InverseDynamics, directory: Path, world_dir: str | Path, train: IDMTrainConfig) -> Path:
+    config = {
+        "idm": dataclasses.asdict(net.config),
+        "in_dim": net.in_dim,
+        "stats": net.stats(),
+        "train": dataclasses.asdict(train),
+        "world_hash": world_hash(world_dir),
+    }
+    weights = dict(net.state_dict())
+    return checkpoint.save(directory, config, weights, kind=IDM_FORMAT)
+
+
+def load_idm(directory: str | Path, world_dir: str | Path | None = None) -> InverseDynamics:
+    """A trained head; with ``world_dir`` it must have been trained on that world model."""
+    config, weights, _ = checkpoint.load(directory, kind=IDM_FORMAT)
+    idm_config = IDMConfig(**config["idm"])
+    if world_dir is not None and idm_config.mode != "bc" and config["world_hash"] != world_hash(world_dir):
+        raise checkpoint.CheckpointError(
+            f"the inverse-dynamics head at {directory} was trained on another world model than {world_dir}"
+        )
+    net = InverseDynamics(idm_config, config["in_dim"], config["stats"])
+    net.load_state_dict(weights)
+    net.eval()
+    return net
+
+
+def world_hash(world_dir: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(world_dir) / "model.safetensors").read_bytes()).hexdigest()[:16]

@@ -1,0 +1,103 @@
+"""The closed-loop runner: it reproduces the expert, survives faulty drivers, counts late plans."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sims.closed_loop import ExpertDriver, PlannerDriver, run_episode, summarise
+from sims.env import PandaEnv
+from sims.robot import panda_tracker
+
+
+@pytest.fixture(scope="module")
+def push_env():
+    env = PandaEnv("push", image_size=0)
+    yield env
+    env.close()
+
+
+def test_expert_through_the_runner_succeeds_without_violations(push_env):
+    tracker = panda_tracker(push_env.arm)
+    results = [run_episode(push_env, tracker, ExpertDriver(push_env), seed) for seed in (1000, 1001)]
+    summary = summarise(results)
+    assert summary["success_rate"] == 1.0
+    assert summary["limit_violations"] == 0 and summary["faults"] == 0
+    assert summary["time_to_success_s"] < 8.0
+    assert results[0].tracking_error < 0.1
+
+
+class Failing:
+    """A driver whose every decision raises, or whose targets are not finite."""
+
+    name = "failing"
+
+    def __init__(self, how: str) -> None:
+        self.how, self.next = how, 0.0
+
+    def reset(self, obs, goal):
+        self.q = obs["joint_states"].copy()
+
+    def due(self, time):
+        return time >= self.next
+
+    def step(self, obs, time):
+        if self.how == "raise":
+            raise RuntimeError("planner exploded")
+        self.next = time + 0.1
+
+    def target(self, time):
+        return np.full(8, np.nan)
+
+    def defer(self, time):
+        self.next = time + 0.1
+
+    def report(self):
+        return {}
+
+
+@pytest.mark.parametrize("how", ["raise", "nan"])
+def test_a_faulty_driver_never_raises_and_the_arm_is_held(push_env, how):
+    push_env.episode_seconds = 1.0
+    try:
+        tracker = panda_tracker(push_env.arm)
+        result = run_episode(push_env, tracker, Failing(how), 1000)
+    finally:
+        push_env.episode_seconds = push_env.task.episode_seconds
+    assert result.faults > 0 and not result.success
+    assert result.limit_violations == 0
+    q0 = PandaEnv("push", image_size=0).reset(seed=1000)[0]["joint_states"]
+    assert np.max(np.abs(push_env.observe()["joint_states"] - q0)) < 0.05  # held at the start posture
+
+
+class SlowPlanner:
+    """Stands in for odeplan.Planner: constant targets, a chosen compute time per plan."""
+
+    def __init__(self, delay_s: float, period_s: float = 0.125) -> None:
+        self.delay_s, self.period_s = delay_s, period_s
+
+    def reset(self, goal=None):
+        self.next_replan, self.latencies_ms, self.missed_deadlines, self.active = 0.0, [], 0, None
+
+    def due(self, time):
+        return time >= self.next_replan
+
+    def step(self, obs, time):
+        self.latencies_ms.append(self.delay_s * 1e3)
+        self.missed_deadlines += self.delay_s > self.period_s
+        self.next_replan += self.period_s
+        self.q = obs["joint_states"]
+
+    def target(self, time):
+        return np.concatenate([self.q, [0.08]])[None]
+
+
+def test_late_plans_are_counted_and_reported(push_env):
+    push_env.episode_seconds = 0.5
+    try:
+        result = run_episode(push_env, panda_tracker(push_env.arm), PlannerDriver(SlowPlanner(0.3)), 1000)
+    finally:
+        push_env.episode_seconds = push_env.task.episode_seconds
+    record = result.record()
+    assert record["replans"] == 4 and record["missed_deadlines"] == 4
+    assert record["replan_ms_p50"] == pytest.approx(300.0)
