@@ -12,6 +12,7 @@ so the models here are freshly initialised at the sizes of the trained ones.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -43,7 +44,8 @@ def _world(obs: str, latent: int, objective: str = "first_order") -> ODEWorld:
 def _planner(world: ODEWorld, steps: int, mode: str = "sequential") -> Planner:
     config = IDMConfig(mode=mode)
     latent = world.model.config.latent_tokens * world.model.config.latent_dim
-    in_dim = latent * (1 + config.subgoals) + 9
+    n, c = world.model.config.tokens
+    in_dim = n * c + latent * (1 + config.subgoals) + 9
     out = (config.subgoals + 1, TARGET_DIM)
     stats = {
         "in_mean": np.zeros(in_dim), "in_std": np.ones(in_dim), "out_mean": np.zeros(out), "out_std": np.ones(out),
@@ -70,7 +72,7 @@ def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: b
     rng = np.random.default_rng(0)
     observation = _observation(obs, batch, rng)
     goal = _observation(obs, batch, rng)
-    planner.config = PlannerConfig(step=planner.config.step, decode=decode)
+    planner.config = dataclasses.replace(planner.config, decode=decode)
     stages: dict[str, list[float]] = {}
     for k in range(repeats + 3):
         plan = planner.plan(observation, goal)

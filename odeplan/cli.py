@@ -345,7 +345,9 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
     from odeplan.world import ODEWorld
 
     world = ODEWorld.load(args.world)
-    config = IDMConfig(mode=args.mode, hidden=args.hidden)
+    config = IDMConfig(
+        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=args.with_goal, step=args.step
+    )
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
     print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
@@ -459,6 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("sequential", "single", "velocity", "bc"), default="sequential")
     p.add_argument("--steps", type=_positive_int, default=4000)
     p.add_argument("--hidden", type=_positive_int, default=256)
+    p.add_argument("--no-observation", action="store_true", help="the head sees the plan, not s_t")
+    p.add_argument("--with-goal", action="store_true", help="the head sees the goal's tokens too")
+    p.add_argument("--step", type=_positive_float, default=0.125, help="the planning ODE solver's step in τ")
     p.add_argument("--lr", type=_positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)

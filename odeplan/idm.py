@@ -46,7 +46,12 @@ TARGET_DIM = 8  # 7 joint positions [rad] and the gripper opening [m]
 @dataclass(frozen=True)
 class IDMConfig:
     """mode (see the module docstring); subgoals n and their spacing Δ in τ; single_tau
-    for the single-subgoal mode; the MLP's hidden width and depth."""
+    for the single-subgoal mode; the MLP's hidden width and depth; observation: the
+    plan-reading modes also see the observation's feature tokens s_t (as the behaviour-
+    cloning head does), so a planner and its baseline differ only in plan against goal;
+    goal: they see the goal's tokens too (then the plan is all a planner has over BC);
+    method and step [τ]: the ODE solver the plans are made with, in training and in
+    closed loop alike (2 RK4 steps over the 0.25 horizon by default)."""
 
     mode: str = "sequential"
     subgoals: int = 5
@@ -54,6 +59,10 @@ class IDMConfig:
     single_tau: float = 0.25
     hidden: int = 256
     depth: int = 3
+    observation: bool = True
+    goal: bool = False
+    method: str = "rk4"
+    step: float = 0.125
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -137,6 +146,12 @@ def plan_features(
     ``shift`` [τ] moves the whole grid ahead (latency compensation): the "current"
     latent is then the one integrated to τ = shift."""
     model = world.model
+
+    def with_observation(feats: torch.Tensor) -> torch.Tensor:
+        parts = [s.flatten(1)] if config.observation else []
+        parts += [goal.flatten(1)] if config.goal else []
+        return torch.cat([*parts, feats], dim=1)
+
     with torch.inference_mode():
         if config.mode == "bc":
             feats = torch.cat([s.flatten(1), goal.flatten(1)], dim=1)
@@ -149,7 +164,7 @@ def plan_features(
             if shift > 0:
                 z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1]
             v = model.velocity(z, zero + shift, z_0, c)
-            return torch.cat([z.flatten(1), v.flatten(1)], dim=1), z.unsqueeze(1)
+            return with_observation(torch.cat([z.flatten(1), v.flatten(1)], dim=1)), z.unsqueeze(1)
         taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
         grid = torch.tensor([0.0, *(shift + taus)], dtype=torch.float32)
         if shift > 0:
@@ -158,7 +173,7 @@ def plan_features(
         if shift > 0:
             z = z[1:]
         z = z.transpose(0, 1)
-        return z.flatten(1), z
+        return with_observation(z.flatten(1)), z
 
 
 def labels(actions: np.ndarray, timestamps: np.ndarray, q: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
@@ -199,6 +214,7 @@ def train_idm(
 ) -> dict[str, float]:
     """Train a head on ``data`` with ``world`` frozen; writes ``<out>/checkpoint`` and ``<out>/log.csv``."""
     out = Path(out)
+    world.method, world.step = config.method, config.step
     dataset = build_dataset(world, config, data, progress)
     x, y = torch.from_numpy(dataset["x"]), torch.from_numpy(dataset["y"])
     n_proprio = dataset["proprio"].shape[1]

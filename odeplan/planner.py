@@ -38,7 +38,8 @@ from odeplan.world import ODEWorld
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """replan_dtau: τ between plans; method/step: the ODE solver and its τ step;
+    """replan_dtau: τ between plans; method/step: the ODE solver and its τ step (None: the
+    ones the inverse-dynamics head was trained with);
     compensate_latency: integrate ahead by the estimated compute time; blend_s [s]: how
     long a new plan is blended in from the previous one; decode: also decode the
     subgoals to feature tokens (for videos; costs a decoder pass); open_loop: the baseline
@@ -47,8 +48,8 @@ class PlannerConfig:
     head still seeing the measured proprioception."""
 
     replan_dtau: float = 0.05
-    method: str = "rk4"
-    step: float = 0.05
+    method: str | None = None
+    step: float | None = None
     compensate_latency: bool = True
     blend_s: float = 0.05
     decode: bool = False
@@ -58,7 +59,7 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if not 0 < self.replan_dtau <= 1:
             raise UsageError(f"replan_dtau must be in (0, 1], got {self.replan_dtau}")
-        if self.step <= 0 or self.blend_s < 0:
+        if (self.step is not None and self.step <= 0) or self.blend_s < 0:
             raise UsageError(f"step must be positive and blend_s ≥ 0, got {self.step} and {self.blend_s}")
 
 
@@ -103,15 +104,14 @@ class Planner:
     def __init__(self, world: ODEWorld, idm: InverseDynamics, config: PlannerConfig | None = None) -> None:
         self.world, self.idm = world, idm
         self.config = config or PlannerConfig()
-        world.method, world.step = self.config.method, self.config.step
+        world.method = self.config.method or idm.config.method
+        world.step = self.config.step or idm.config.step
         self.period_s = self.config.replan_dtau * world.horizon_s
         self.reset()
 
     @staticmethod
     def load(world_dir: str | Path, idm_dir: str | Path, config: PlannerConfig | None = None) -> Planner:
-        config = config or PlannerConfig()
-        world = ODEWorld.load(world_dir, config.method, config.step)
-        return Planner(world, load_idm(idm_dir, world_dir), config)
+        return Planner(ODEWorld.load(world_dir), load_idm(idm_dir, world_dir), config)
 
     @property
     def mode(self) -> str:
@@ -232,7 +232,13 @@ class Planner:
         latents = z[:, index]
         p = torch.from_numpy(proprio(observation)).reshape(z.shape[0], -1)
         with torch.inference_mode():
-            x = torch.cat([latents.flatten(1), p], dim=1)
+            parts = [latents.flatten(1), p]
+            if cfg.goal:
+                assert self.goal is not None
+                parts.insert(0, self.goal.expand(z.shape[0], *self.goal.shape[1:]).flatten(1))
+            if cfg.observation:
+                parts.insert(0, self.world.tokens(observation).flatten(1))
+            x = torch.cat(parts, dim=1)
             targets = self.idm.targets(x, p[:, :7]).numpy().astype(np.float64)
         total = (_time.perf_counter() - start) * 1e3
         timing = {"encode": 0.0, "integrate": 0.0, "decode": 0.0, "inverse_dynamics": total, "total": total}

@@ -27,7 +27,7 @@ def tiny_world(latent: int = 8) -> ODEWorld:
 def tiny_head(world: ODEWorld, mode: str = "sequential") -> InverseDynamics:
     config = IDMConfig(mode=mode, hidden=16, depth=2)
     d = world.model.config.latent_dim
-    in_dim = {"sequential": d * 6, "single": d * 2, "velocity": d * 2, "bc": 24}[mode] + 9
+    in_dim = {"sequential": d * 6, "single": d * 2, "velocity": d * 2, "bc": 24}[mode] + 9 + (0 if mode == "bc" else 12)
     stats = {
         "in_mean": np.zeros(in_dim), "in_std": np.ones(in_dim), "out_mean": np.zeros((6, 8)),
         "out_std": np.ones((6, 8)), "proprio_mean": np.zeros(9), "proprio_std": np.ones(9),
@@ -138,7 +138,7 @@ def test_step_replans_every_dtau_and_takes_effect_after_its_latency(monkeypatch)
 
 def test_open_loop_reads_subgoals_off_one_trajectory():
     world = tiny_world()
-    planner = Planner(world, tiny_head(world), PlannerConfig(open_loop=True, compensate_latency=False))
+    planner = Planner(world, tiny_head(world), PlannerConfig(open_loop=True, compensate_latency=False, step=0.05))
     goal = observation(seed=2)
     planner.reset(goal)
     first = planner.step(observation(seed=0), 0.0)
