@@ -45,7 +45,7 @@ def _planner(world: ODEWorld, steps: int, mode: str = "sequential") -> Planner:
     config = IDMConfig(mode=mode)
     latent = world.model.config.latent_tokens * world.model.config.latent_dim
     n, c = world.model.config.tokens
-    in_dim = n * c + latent * (1 + config.subgoals) + 9
+    in_dim = 2 * n * c + latent * (1 + config.subgoals) + 9  # s_t and goal tokens, latents, proprioception
     out = (config.subgoals + 1, TARGET_DIM)
     stats = {
         "in_mean": np.zeros(in_dim), "in_std": np.ones(in_dim), "out_mean": np.zeros(out), "out_std": np.ones(out),

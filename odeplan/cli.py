@@ -346,7 +346,7 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
 
     world = ODEWorld.load(args.world)
     config = IDMConfig(
-        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=args.with_goal, step=args.step
+        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step
     )
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
@@ -462,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, default=4000)
     p.add_argument("--hidden", type=_positive_int, default=256)
     p.add_argument("--no-observation", action="store_true", help="the head sees the plan, not s_t")
-    p.add_argument("--with-goal", action="store_true", help="the head sees the goal's tokens too")
+    p.add_argument("--no-goal", action="store_true", help="the head sees the plan without the goal's tokens")
     p.add_argument("--step", type=_positive_float, default=0.125, help="the planning ODE solver's step in τ")
     p.add_argument("--lr", type=_positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)

@@ -11,7 +11,9 @@ the behaviour-cloning baseline that does without the world model):
 - ``velocity``: v_θ(z_t, 0; z_t, c), the field at the current state;
 - ``bc``: no world model: the observation's and the goal's feature tokens.
 
-The network is an MLP on the concatenated inputs; its labels are the recorded
+By default the plan-reading modes also see the observation's and the goal's
+feature tokens, the behaviour-cloning head's whole input, so that a planner and its
+baseline differ by the plan alone. The network is an MLP on the concatenated inputs; its labels are the recorded
 targets at the grid's times (held after the episode's end), joint targets taken
 relative to the current joint positions, all standardised on the training set.
 It is trained with the world model frozen, on the plans the world model itself
@@ -60,7 +62,7 @@ class IDMConfig:
     hidden: int = 256
     depth: int = 3
     observation: bool = True
-    goal: bool = False
+    goal: bool = True
     method: str = "rk4"
     step: float = 0.125
 
@@ -88,8 +90,11 @@ class IDMTrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch < 1 or self.lr <= 0 or self.proprio_noise < 0:
-            raise UsageError("steps and batch must be ≥ 1, lr positive, proprio_noise ≥ 0")
+        if self.steps < 10 or self.batch < 1 or self.lr <= 0 or self.proprio_noise < 0:
+            raise UsageError(
+                f"steps must be ≥ 10 and batch ≥ 1, lr positive, proprio_noise ≥ 0; got steps {self.steps}, "
+                f"batch {self.batch}, lr {self.lr}, proprio_noise {self.proprio_noise}"
+            )
 
 
 class InverseDynamics(nn.Module):
@@ -233,7 +238,9 @@ def train_idm(
     held[torch.randperm(len(x))[: max(1, len(x) // 20)]] = True
     xt, yt, xv, yv = x[~held], target[~held], x[held], target[held]
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=0.05)
+    # one cycle: warm-up over 5 % of the steps (at least 2), then cosine annealing
+    pct = max(0.05, 2.0 / train.steps)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=pct)
     noise = torch.zeros(x.shape[1])
     noise[-n_proprio:] = train.proprio_noise * net.in_std[-n_proprio:]
     gen = torch.Generator().manual_seed(train.seed)

@@ -33,14 +33,45 @@ def test_bench_tracker_reports_every_backend(tmp_path):
     assert {"median_us", "p99_us", "violations", "tracking_error_rad"} <= result.keys()
 
 
-def test_demo_writes_video_and_summary(tmp_path):
+def test_demo_plans_with_the_shipped_checkpoint_and_writes_video_and_summary(tmp_path):
     video, summary = tmp_path / "demo.mp4", tmp_path / "demo.json"
-    code = main(
-        ["demo", "--task", "reach", "--episodes", "1", "--video", str(video), "--json", str(summary), "--quiet"]
-    )
+    code = main(["demo", "--episodes", "1", "--video", str(video), "--json", str(summary), "--quiet"])
     assert code == 0 and video.stat().st_size > 1000
     result = json.loads(summary.read_text())
-    assert result["success_rate"] == 1.0 and result["limit_violations"] == 0
+    assert result["policy"] == "planner" and result["task"] == "push" and result["obs"] == "state"
+    assert result["limit_violations"] == 0 and result["faults"] == 0
+    assert result["replan_ms_p50"] > 0 and result["episodes_detail"][0]["replans"] > 10
+
+
+def test_collect_train_train_idm_run_chain(tmp_path):
+    data, runs = tmp_path / "push.hdf5", tmp_path / "runs"
+    argv = ["collect", "--task", "push", "--episodes", "3", "--out", str(data), "--image-size", "0", "--quiet"]
+    assert main(argv) == 0
+    world = runs / "wm"
+    assert main(["train", "--data", str(data), "--out", str(world), "--size", "ci", "--steps", "20", "--quiet"]) == 0
+    for mode in ("sequential", "bc"):
+        out = runs / ("bc" if mode == "bc" else f"idm-{mode}")
+        argv = ["train-idm", "--world", str(world / "checkpoint"), "--data", str(data), "--out", str(out)]
+        assert main([*argv, "--mode", mode, "--steps", "20", "--quiet"]) == 0
+        assert (out / "checkpoint" / "model.safetensors").exists()
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    for name, src in (("world", world), ("idm-sequential", runs / "idm-sequential"), ("bc", runs / "bc")):
+        (ck / name).symlink_to(src / "checkpoint")
+    for policy in ("planner", "bc", "open-loop"):
+        report = tmp_path / f"{policy}.json"
+        argv = ["run", "--checkpoint", str(ck), "--policy", policy, "--episodes", "1", "--json", str(report)]
+        assert main([*argv, "--quiet"]) == 0
+        result = json.loads(report.read_text())
+        assert {"success_rate", "limit_violations", "missed_deadlines", "replan_ms_p50", "episodes_detail"} <= set(
+            result
+        )
+        assert result["limit_violations"] == 0 and result["faults"] == 0
+    report = tmp_path / "eval.json"
+    assert main(["eval", "--checkpoint", str(world / "checkpoint"), "--data", str(data), "--json", str(report)]) == 0
+    assert {"mse_16", "copy_mse_16", "effective_rank", "backward_16", "ms_per_frame"} <= set(
+        json.loads(report.read_text())
+    )
 
 
 @pytest.mark.parametrize(
@@ -50,6 +81,8 @@ def test_demo_writes_video_and_summary(tmp_path):
         (["collect", "--episodes", "0", "--out", "x.hdf5"], "expected a positive integer, got 0"),
         (["collect", "--image-size", "7", "--out", "x.hdf5"], "image size must be 0"),
         (["bench", "planner"], "invalid choice: 'planner'"),
+        (["run", "--policy", "teleop"], "invalid choice: 'teleop'"),
+        (["train-idm", "--world", "w", "--data", "d", "--out", "o", "--lr", "-1"], "expected a positive finite number"),
     ],
 )
 def test_bad_arguments_name_the_value_and_the_choices(argv, message, capsys):

@@ -27,7 +27,8 @@ def tiny_world(latent: int = 8) -> ODEWorld:
 def tiny_head(world: ODEWorld, mode: str = "sequential") -> InverseDynamics:
     config = IDMConfig(mode=mode, hidden=16, depth=2)
     d = world.model.config.latent_dim
-    in_dim = {"sequential": d * 6, "single": d * 2, "velocity": d * 2, "bc": 24}[mode] + 9 + (0 if mode == "bc" else 12)
+    plan = {"sequential": d * 6, "single": d * 2, "velocity": d * 2, "bc": 0}[mode]
+    in_dim = plan + 24 + 9  # the plan's latents, s_t and goal tokens, proprioception
     stats = {
         "in_mean": np.zeros(in_dim), "in_std": np.ones(in_dim), "out_mean": np.zeros((6, 8)),
         "out_std": np.ones((6, 8)), "proprio_mean": np.zeros(9), "proprio_std": np.ones(9),
