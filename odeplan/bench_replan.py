@@ -100,7 +100,7 @@ def bench_replan(
     progress: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Rows of figures per (obs, latent, steps, batch) and the headline keys at the default size
-    (pixels, latent 64, 5 RK4 steps, batch 1)."""
+    (pixels, latent 64, 2 RK4 steps over the 0.25 horizon as the shipped heads plan, batch 1)."""
     from tqdm import tqdm
 
     threads = torch.get_num_threads()
@@ -124,7 +124,7 @@ def bench_replan(
     finally:
         torch.set_num_threads(threads)
     head = next(
-        (r for r in rows if (r["obs"], r["latent_dim"], r["solver_steps"], r["batch"]) == ("pixels", 64, 5, 1)),
+        (r for r in rows if (r["obs"], r["latent_dim"], r["solver_steps"], r["batch"]) == ("pixels", 64, 2, 1)),
         rows[0],
     )
     return {

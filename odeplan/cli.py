@@ -191,7 +191,7 @@ def _bench_replan(args: argparse.Namespace) -> int:
 
     quick = args.size == "ci"
     result = bench_replan(
-        latents=(64,) if quick else (32, 64, 128), solver_steps=(1, 5) if quick else (1, 2, 5),
+        latents=(64,) if quick else (32, 64, 128), solver_steps=(1, 2) if quick else (1, 2, 5),
         repeats=10 if quick else 50, progress=not args.quiet,
     )  # fmt: skip
     rows = [

@@ -174,3 +174,18 @@ def test_missing_goal_and_bad_observation_give_typed_errors():
         planner.plan({"joint_states": np.zeros(7)}, observation())
     with pytest.raises(UsageError, match="no plan yet"):
         planner.target(0.0)
+
+
+def test_bench_replan_reports_every_stage_and_the_discrete_ratio():
+    from odeplan.bench_replan import bench_replan
+
+    result = bench_replan(latents=(16,), solver_steps=(1, 2), batches=(1,), obs_kinds=("state",), repeats=3,
+                          progress=False)  # fmt: skip
+    assert len(result["rows"]) == 2
+    for row in result["rows"]:
+        for stage in ("encode", "integrate", "decode", "inverse_dynamics"):
+            assert row[f"{stage}_ms_p50"] >= 0
+        assert row["replan_ms_p99"] >= row["replan_ms_p50"] > 0
+    one, two = result["rows"]
+    assert two["integrate_ms_p50"] > one["integrate_ms_p50"]  # more solver steps cost more
+    assert result["discrete_over_ode"] > 0
