@@ -307,7 +307,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from odeplan.data import EpisodeReader
 
         eps = list(EpisodeReader(args.data).episodes())
-        episodes = [world.backbone.encode(e.obs).numpy() for e in eps]
+        episodes = [world.tokens(e.obs).numpy() for e in eps]
         stamps = [e.timestamps for e in eps]
     held = len(episodes) if args.all else max(1, len(episodes) // 10)
     test_eps, test_ts = episodes[-held:], stamps[-held:]

@@ -143,6 +143,11 @@ def proprio(obs: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=-1)
 
 
+def context_features(config: IDMConfig, s: torch.Tensor, goal: torch.Tensor) -> list[torch.Tensor]:
+    """The observation's and the goal's tokens, flat, as far as a plan-reading head sees them."""
+    return [t.flatten(1) for t, used in ((s, config.observation), (goal, config.goal)) if used]
+
+
 def plan_features(
     world: ODEWorld, config: IDMConfig, s: torch.Tensor, goal: torch.Tensor, shift: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,9 +158,7 @@ def plan_features(
     model = world.model
 
     def with_observation(feats: torch.Tensor) -> torch.Tensor:
-        parts = [s.flatten(1)] if config.observation else []
-        parts += [goal.flatten(1)] if config.goal else []
-        return torch.cat([*parts, feats], dim=1)
+        return torch.cat([*context_features(config, s, goal), feats], dim=1)
 
     with torch.inference_mode():
         if config.mode == "bc":
@@ -171,10 +174,8 @@ def plan_features(
             v = model.velocity(z, zero + shift, z_0, c)
             return with_observation(torch.cat([z.flatten(1), v.flatten(1)], dim=1)), z.unsqueeze(1)
         taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
-        grid = torch.tensor([0.0, *(shift + taus)], dtype=torch.float32)
-        if shift > 0:
-            grid = torch.tensor([0.0, shift, *(shift + taus)], dtype=torch.float32)
-        z = world.latents(s, goal, grid)  # (L, B, K, D)
+        points = [0.0, shift, *(shift + taus)] if shift > 0 else [0.0, *taus]
+        z = world.latents(s, goal, torch.tensor(points, dtype=torch.float32))  # (L, B, K, D)
         if shift > 0:
             z = z[1:]
         z = z.transpose(0, 1)

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from odeplan.exceptions import UsageError
-from odeplan.idm import InverseDynamics, load_idm, plan_features, proprio
+from odeplan.idm import InverseDynamics, context_features, load_idm, plan_features, proprio
 from odeplan.world import ODEWorld
 
 
@@ -232,13 +232,10 @@ class Planner:
         latents = z[:, index]
         p = torch.from_numpy(proprio(observation)).reshape(z.shape[0], -1)
         with torch.inference_mode():
-            parts = [latents.flatten(1), p]
-            if cfg.goal:
-                assert self.goal is not None
-                parts.insert(0, self.goal.expand(z.shape[0], *self.goal.shape[1:]).flatten(1))
-            if cfg.observation:
-                parts.insert(0, self.world.tokens(observation).flatten(1))
-            x = torch.cat(parts, dim=1)
+            assert self.goal is not None
+            goal = self.goal.expand(z.shape[0], *self.goal.shape[1:])
+            context = context_features(cfg, self.world.tokens(observation), goal)
+            x = torch.cat([*context, latents.flatten(1), p], dim=1)
             targets = self.idm.targets(x, p[:, :7]).numpy().astype(np.float64)
         total = (_time.perf_counter() - start) * 1e3
         timing = {"encode": 0.0, "integrate": 0.0, "decode": 0.0, "inverse_dynamics": total, "total": total}

@@ -200,7 +200,9 @@ def _fault(faults: list[str], message: str) -> None:
 
 
 def _is_state(world: Any) -> bool:
-    return type(world.backbone).__name__ == "StateBackbone"
+    from odeplan.backbones.state import StateBackbone
+
+    return isinstance(world.backbone, StateBackbone)
 
 
 def run_episode(
