@@ -144,13 +144,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     steps = args.steps or steps
     frames: list[Any] = []
     if args.obs == "pixels":
-        from odeplan.backbones.train_conv import PixelBackboneRef, episode_frames, pixel_episodes
+        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
 
         if not args.backbone:
-            raise UsageError("--obs pixels needs --backbone DIR (made by odeplan train-backbone)")
-        _, episodes, stamps = pixel_episodes(args.data, args.backbone)
-        backbone: Any = PixelBackboneRef(args.backbone)
-        frames = episode_frames(args.data)[0]
+            raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
+        net, episodes, stamps = pixel_episodes(args.data, args.backbone, progress=not args.quiet)
+        backbone: Any = PixelBackboneRef(args.backbone, net)
+        if net.has_decoder:  # PSNR and SSIM of decoded frames; DINOv2 is scored in feature space only
+            frames = episode_frames(args.data)[0]
     else:
         backbone, episodes, stamps = state_episodes(args.data)
     held_out = max(1, len(episodes) // 10)
@@ -242,7 +243,8 @@ def _bench_world(args: argparse.Namespace) -> int:
 
 def cmd_train_backbone(args: argparse.Namespace) -> int:
     from odeplan.backbones.conv import ConvConfig
-    from odeplan.backbones.train_conv import episode_frames, train_backbone
+    from odeplan.backbones.images import episode_frames
+    from odeplan.backbones.train_conv import train_backbone
 
     size = int(episode_frames(args.data)[0][0].shape[1])
     result = train_backbone(
@@ -275,7 +277,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
             tokens = [world.backbone.encode(e.obs).numpy() for e in episodes]
     states, ts = tokens[args.episode], stamps[args.episode]
     pred, nearest = predicted_tokens(world, states, ts, args.anchor, args.frames, args.fps, args.backward)
-    if pixels:
+    first: Path | None = None
+    if pixels and not world.backbone.has_decoder:
+        print("this backbone has no pixel decoder (DINOv2): no video of predicted frames, only the latent plot")
+    elif pixels:
         with torch.inference_mode():
             decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
         real = episodes[args.episode].obs["agentview_rgb"][nearest]
@@ -284,7 +289,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
         first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
     shown = range(min(len(tokens), 6))
     second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
-    print(f"wrote {first}\nwrote {second}")
+    for written in (first, second):
+        if written is not None:
+            print(f"wrote {written}")
     return 0
 
 
@@ -299,10 +306,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     pixels = not isinstance(world.backbone, StateBackbone)
     frames: list[Any] = []
     if pixels:
-        from odeplan.backbones.train_conv import episode_frames, pixel_episodes
+        from odeplan.backbones.images import episode_frames, pixel_episodes
 
         _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint))
-        frames = episode_frames(args.data)[0]
+        if world.backbone.has_decoder:
+            frames = episode_frames(args.data)[0]
     else:
         from odeplan.data import EpisodeReader
 
@@ -412,7 +420,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="HDF5 demonstrations")
     p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv, eval.json")
     p.add_argument("--obs", choices=("state", "pixels"), default="state")
-    p.add_argument("--backbone", default=None, help="pixels: the image backbone (odeplan train-backbone)")
+    p.add_argument(
+        "--backbone",
+        default=None,
+        help="pixels: the image backbone, a folder from odeplan train-backbone or a saved DINOv2 model",
+    )
     p.add_argument("--size", choices=("ci", "default"), default="default")
     p.add_argument("--steps", type=_positive_int, default=None, help="override the size's step count")
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="peak learning rate of AdamW")

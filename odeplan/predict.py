@@ -69,7 +69,7 @@ def write_video(path: str | Path, real: np.ndarray, predicted: np.ndarray, fps: 
     if out.suffix == ".mp4":
         imageio.mimsave(tmp, list(frames), fps=fps, macro_block_size=1)
     else:
-        imageio.mimsave(tmp, list(frames), fps=fps)
+        imageio.mimsave(tmp, list(frames), duration=1000.0 / fps, loop=0)  # gif: ms per frame
     tmp.replace(out)
     return out
 

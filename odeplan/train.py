@@ -146,7 +146,7 @@ class Trainer:
             "loss": dataclasses.asdict(self.loss_config),
             "train": dataclasses.asdict(self.config),
             "backbone": {
-                "kind": "state" if isinstance(self.backbone, StateBackbone) else "conv",
+                "kind": "state" if isinstance(self.backbone, StateBackbone) else self.backbone.kind,
                 **self.backbone.state_dict(),
             },
             "frame_s": self.sampler.frame_tau[0] * self.sampler.horizon_s,

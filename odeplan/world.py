@@ -35,7 +35,7 @@ class ODEWorld:
     objective: 'discrete' models step frame by frame (``frame_tau`` long) instead."""
 
     model: PTFlow
-    backbone: Any  # StateBackbone or ConvBackbone
+    backbone: Any  # StateBackbone, ConvBackbone or Dinov2Backbone
     horizon_s: float = 2.5
     method: str = "rk4"
     step: float = 0.05
@@ -54,15 +54,12 @@ class ODEWorld:
         backbone: Any
         if kind == "state":
             backbone = StateBackbone.from_state_dict(config["backbone"])
-        elif kind == "conv":
-            from odeplan.backbones.train_conv import backbone_hash, load_backbone
+        elif kind in ("conv", "dinov2"):
+            from odeplan.backbones.images import load_recorded_backbone
 
-            where = config["backbone"]["directory"]
-            if backbone_hash(where) != config["backbone"]["hash"]:
-                raise UsageError(f"the image backbone at {where} is not the one this model was trained with")
-            backbone = load_backbone(where)
+            backbone = load_recorded_backbone(config["backbone"])
         else:
-            raise UsageError(f"unknown backbone kind {kind!r}; expected 'state' or 'conv'")
+            raise UsageError(f"unknown backbone kind {kind!r}; expected 'state', 'conv' or 'dinov2'")
         horizon = float(config["train"]["horizon_s"])
         objective = config["loss"].get("objective", "first_order")
         frame_tau = float(config.get("frame_s", 0.05)) / horizon

@@ -44,6 +44,8 @@ def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
 
 
 class ConvBackbone(nn.Module):
+    has_decoder = True
+
     def __init__(self, config: ConvConfig) -> None:
         super().__init__()
         self.config = config

@@ -1,9 +1,9 @@
-"""Training the convolutional backbone on episode frames, and caching its features.
+"""Training the convolutional backbone on episode frames.
 
 ``train_backbone`` fits the autoencoder on every frame of a demonstration file
-(AdamW, cosine decay, progress bar) and writes a checkpoint. ``pixel_episodes``
-encodes each episode once and caches the tokens next to the episode file
-(``<file>.features/<backbone hash>.npz``), so PT-Flow training never re-encodes.
+(AdamW, cosine decay, progress bar) and writes a checkpoint; ``load_backbone`` reads
+it back. Encoding episodes with it (or with DINOv2) and caching the tokens is
+``odeplan.backbones.images``.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,20 +19,7 @@ from tqdm import tqdm
 
 from odeplan import checkpoint
 from odeplan.backbones.conv import ConvBackbone, ConvConfig, image_loss, psnr
-from odeplan.data import EpisodeReader
-from odeplan.exceptions import UsageError
-
-IMAGE_KEY = "agentview_rgb"
-
-
-def episode_frames(path: str | Path, key: str = IMAGE_KEY) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    frames, stamps = [], []
-    for ep in EpisodeReader(path).episodes():
-        if key not in ep.obs:
-            raise UsageError(f"{path} has no {key!r} observations; collect with --image-size 64")
-        frames.append(ep.obs[key])
-        stamps.append(ep.timestamps)
-    return frames, stamps
+from odeplan.backbones.images import episode_frames
 
 
 def train_backbone(
@@ -80,44 +66,3 @@ def load_backbone(directory: str | Path) -> ConvBackbone:
 
 def backbone_hash(directory: str | Path) -> str:
     return hashlib.sha256((Path(directory) / "model.safetensors").read_bytes()).hexdigest()[:16]
-
-
-def pixel_episodes(
-    data: str | Path, backbone_dir: str | Path
-) -> tuple[ConvBackbone, list[np.ndarray], list[np.ndarray]]:
-    """(backbone, tokens per episode (T, N, C), timestamps), cached next to ``data``."""
-    net = load_backbone(backbone_dir)
-    cache = Path(str(data) + ".features") / f"{backbone_hash(backbone_dir)}.npz"
-    frames, stamps = episode_frames(data)
-    if cache.exists():
-        with np.load(cache) as f:
-            if len(f.files) == len(frames):
-                return net, [f[f"ep_{i}"] for i in range(len(frames))], stamps
-    tokens = []
-    with torch.inference_mode():
-        for ep in frames:
-            chunks = np.array_split(ep, max(1, len(ep) // 64))
-            tokens.append(torch.cat([net.encode(torch.from_numpy(c)) for c in chunks]).numpy())
-    cache.parent.mkdir(exist_ok=True)
-    tmp = cache.with_name(cache.stem + ".tmp.npz")
-    arrays: dict[str, np.ndarray] = {f"ep_{i}": t for i, t in enumerate(tokens)}
-    np.savez(tmp, **arrays)  # type: ignore[arg-type]
-    os.replace(tmp, cache)
-    return net, tokens, stamps
-
-
-class PixelBackboneRef:
-    """What a PT-Flow checkpoint records of its frozen image backbone: where it is and which
-    weights (a hash), so that loading finds the same one."""
-
-    def __init__(self, directory: str | Path) -> None:
-        self.directory = Path(directory)
-        self.net = load_backbone(directory)
-        self.hash = backbone_hash(directory)
-
-    @property
-    def tokens(self) -> tuple[int, int]:
-        return self.net.tokens
-
-    def state_dict(self) -> dict[str, object]:
-        return {"directory": str(self.directory.resolve()), "hash": self.hash}

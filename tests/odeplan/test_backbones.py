@@ -43,7 +43,8 @@ def test_image_metrics():
 
 
 def test_backbone_training_improves_reconstruction_and_features_are_cached(tmp_path):
-    from odeplan.backbones.train_conv import pixel_episodes, train_backbone
+    from odeplan.backbones.images import pixel_episodes
+    from odeplan.backbones.train_conv import train_backbone
     from sims.collect import collect
 
     data = tmp_path / "reach.hdf5"
