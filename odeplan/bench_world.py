@@ -13,8 +13,11 @@ episodes and scored on the same held-out ones (the last tenth):
 
 Besides, a PT-Flow model trained on every third frame is scored on the skipped
 frames against linear interpolation of the observed ones (any temporal resolution).
-State observations are scored in the normalised state space; the pixel figures
-(PSNR, SSIM) need the image backbones and are reported as null until then.
+State observations are scored in the normalised state space. With an image backbone
+(``--backbone DIR``) the MSE figures are in its feature space, and, where the backbone
+has a pixel decoder (the convolutional one), every prediction is also decoded and
+scored in PSNR and SSIM against the recorded frames; the pixel figures are null for
+state observations and for DINOv2, which has no decoder.
 """
 
 from __future__ import annotations
@@ -27,7 +30,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
+from odeplan.evaluate import (
+    backward_error,
+    latent_ranks,
+    pixel_scores,
+    prediction_errors,
+    reconstruction_error,
+    rollout_ms,
+)
 from odeplan.ptflow import LossConfig, ModelConfig
 from odeplan.train import TrainConfig, Trainer, sampler_for, state_episodes
 from odeplan.world import ODEWorld
@@ -58,9 +68,10 @@ def _train(
     out: Path,
     seed: int,
     progress: bool,
+    lr: float,
 ) -> ODEWorld:
     latent, depth, hidden, steps, batch, warmup = SIZES[size]
-    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed)
+    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed, lr=lr)
     model = ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden, **model_kw)
     trainer = Trainer(
         model,
@@ -74,13 +85,18 @@ def _train(
     return ODEWorld.load(out / name / "checkpoint")
 
 
-def interpolation_errors(world: ODEWorld, episodes: list[np.ndarray], seed: int = 0) -> dict[str, float]:
+def interpolation_errors(
+    world: ODEWorld, episodes: list[np.ndarray], frames: list[np.ndarray] | None = None, seed: int = 0
+) -> dict[str, float]:
     """A model trained on every third frame, scored on the two skipped frames after each observed
-    anchor, beside linear interpolation between the observed frames around them."""
+    anchor, beside linear interpolation between the observed frames around them; with the
+    recorded ``frames``, also in PSNR of the decoded predictions (interpolating the pixels)."""
+    from odeplan.backbones.conv import psnr
+
     rng = np.random.default_rng(seed)
-    model_err, linear_err = [], []
+    model_err, linear_err, model_psnr, linear_psnr = [], [], [], []
     fine_tau = world.frame_tau / 3  # the original frame spacing
-    for states in episodes:
+    for i, states in enumerate(episodes):
         t = states.shape[0]
         anchors = 3 * rng.integers(0, (t - 4) // 3, 8)
         s_0 = torch.from_numpy(states[anchors])
@@ -91,20 +107,48 @@ def interpolation_errors(world: ODEWorld, episodes: list[np.ndarray], seed: int 
             linear = states[anchors] + (k / 3) * (states[anchors + 3] - states[anchors])
             model_err.extend(((pred[k] - truth) ** 2).mean(axis=(1, 2)).tolist())
             linear_err.extend(((linear - truth) ** 2).mean(axis=(1, 2)).tolist())
-    return {"interp_mse": float(np.mean(model_err)), "linear_interp_mse": float(np.mean(linear_err))}
+            if frames is not None:
+                real = frames[i].astype(np.float64)
+                lerp = real[anchors] + (k / 3) * (real[anchors + 3] - real[anchors])
+                with torch.inference_mode():
+                    decoded = world.backbone.decode(torch.from_numpy(pred[k])).numpy()
+                model_psnr.append(psnr(decoded, frames[i][anchors + k]))
+                linear_psnr.append(psnr(np.round(lerp).astype(np.uint8), frames[i][anchors + k]))
+    result = {"interp_mse": float(np.mean(model_err)), "linear_interp_mse": float(np.mean(linear_err))}
+    if frames is not None:
+        result.update(interp_psnr=float(np.mean(model_psnr)), linear_interp_psnr=float(np.mean(linear_psnr)))
+    return result
 
 
 def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None = None, seed: int = 0,
-                      progress: bool = True) -> dict[str, Any]:  # fmt: skip
-    """Train and score every variant; returns the JSON of ``odeplan bench world-model``."""
-    backbone, episodes, stamps = state_episodes(data)
+                      progress: bool = True, lr: float = 1e-4,
+                      backbone_dir: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
+    """Train and score every variant on state observations, or on the tokens of the image
+    backbone in ``backbone_dir``; returns the JSON of ``odeplan bench world-model``."""
+    backbone: Any
+    frames: list[np.ndarray] | None = None
+    if backbone_dir is None:
+        backbone, episodes, stamps = state_episodes(data)
+    else:
+        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
+
+        net, episodes, stamps = pixel_episodes(data, backbone_dir, progress=progress)
+        backbone = PixelBackboneRef(backbone_dir, net)
+        if net.has_decoder:
+            frames = episode_frames(data)[0]
     held = max(1, len(episodes) // 10)
     train_eps, test_eps, train_ts, test_ts = episodes[:-held], episodes[-held:], stamps[:-held], stamps[-held:]
+    test_frames = frames[-held:] if frames is not None else None
     folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="odeplan-bench-"))
-    result: dict[str, Any] = {"size": size, "obs": "state", "train_episodes": len(train_eps), "test_episodes": held}
+    obs = "state" if backbone_dir is None else f"pixels ({backbone.kind})"
+    result: dict[str, Any] = {"size": size, "obs": obs, "lr": lr, "train_episodes": len(train_eps),
+                              "test_episodes": held}  # fmt: skip
+    result.update(dict.fromkeys(("ae_psnr", "copy_psnr_16", "copy_psnr_64", "interp_psnr", "linear_interp_psnr",
+                                 "backward_psnr_16", "backward_copy_psnr_16")))  # fmt: skip
     worlds = {}
+    pixel_keys = ("psnr_16", "psnr_64", "ssim_16", "ssim_64", "dyn_recon_psnr")
     for name, (model_kw, loss_kw) in VARIANTS.items():
-        world = _train(name, model_kw, loss_kw, size, backbone, train_eps, train_ts, folder, seed, progress)
+        world = _train(name, model_kw, loss_kw, size, backbone, train_eps, train_ts, folder, seed, progress, lr)
         worlds[name] = world
         errors = prediction_errors(world, test_eps, test_ts)
         ranks = latent_ranks(world, test_eps)
@@ -115,21 +159,24 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
             "dyn_recon_mse": reconstruction_error(world, test_eps),
             "effective_rank": ranks["effective_rank"],
             "latent_dim": cfg.latent_tokens * cfg.latent_dim,
-            "psnr_16": None, "psnr_64": None, "ssim_16": None, "ssim_64": None, "dyn_recon_psnr": None,
+            **dict.fromkeys(pixel_keys),
         }  # fmt: skip
+        if test_frames is not None:
+            scores = pixel_scores(world, test_frames, test_eps, test_ts)
+            result[name].update({k: scores[k] for k in pixel_keys})
+            result.update(ae_psnr=scores["ae_psnr"], copy_psnr_16=scores["copy_psnr_16"],
+                          copy_psnr_64=scores["copy_psnr_64"])  # fmt: skip
         result["copy_state_mse_16"], result["copy_state_mse_64"] = errors["copy_16"], errors["copy_64"]
         result["linear_state_mse_16"], result["linear_state_mse_64"] = errors["linear_16"], errors["linear_64"]
         result["feature_effective_rank"] = ranks["feature_effective_rank"]
     sub_eps = [e[::3] for e in train_eps]
     sub_ts = [ts[::3] for ts in train_ts]
-    sparse = _train("odeworld_every_third", {}, {}, size, backbone, sub_eps, sub_ts, folder, seed, progress)
-    result.update(interpolation_errors(sparse, test_eps))
-    result.update(backward_error(worlds["odeworld"], test_eps))
+    sparse = _train("odeworld_every_third", {}, {}, size, backbone, sub_eps, sub_ts, folder, seed, progress, lr)
+    result.update(interpolation_errors(sparse, test_eps, test_frames))
+    result.update(backward_error(worlds["odeworld"], test_eps, frames=test_frames))
     result["rollout64_ms"] = rollout_ms(worlds["odeworld"], backbone.tokens)
-    result.update({"ae_psnr": None, "copy_psnr_16": None, "interp_psnr": None, "linear_interp_psnr": None,
-                   "backward_psnr_16": None})  # fmt: skip
     result["run_folder"] = str(folder)
     result["train_config"] = dataclasses.asdict(
-        TrainConfig(steps=SIZES[size][3], warmup=min(SIZES[size][5], SIZES[size][3] // 10))
+        TrainConfig(steps=SIZES[size][3], warmup=min(SIZES[size][5], SIZES[size][3] // 10), lr=lr)
     )
     return result

@@ -220,22 +220,31 @@ def _bench_world(args: argparse.Namespace) -> int:
     from odeplan.bench_world import VARIANTS, bench_world_model
 
     data = args.data
+    if args.backbone and data is None:
+        raise UsageError("bench world-model --backbone needs --data: the frames the backbone encodes")
     if data is None:  # collect Push demonstrations first
         from sims.collect import collect
 
         episodes = {"ci": 40, "default": 100}[args.size]
         data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")
         collect("push", episodes, data, image_size=0, progress=not args.quiet)
-    result = bench_world_model(data, args.size, out=args.out, progress=not args.quiet)
-    rows = [
-        [name, result[name]["state_mse_16"], result[name]["state_mse_64"], result[name]["dyn_recon_mse"],
-         result[name]["effective_rank"], result[name]["latent_dim"]]
-        for name in VARIANTS
-    ]  # fmt: skip
-    rows.append(["copy first frame", result["copy_state_mse_16"], result["copy_state_mse_64"], "", "", ""])
-    rows.append(["linear extrapolation", result["linear_state_mse_16"], result["linear_state_mse_64"], "", "", ""])
-    print(table(rows, ["model", "state MSE 16", "state MSE 64", "dyn recon MSE", "effective rank", "latent dim"]))
+    result = bench_world_model(
+        data, args.size, out=args.out, progress=not args.quiet, lr=args.lr, backbone_dir=args.backbone
+    )
+    pixels = result["odeworld"]["psnr_16"] is not None
+    cols = ["state_mse_16", "state_mse_64", "dyn_recon_mse", "effective_rank", "latent_dim"]
+    cols += ["psnr_16", "psnr_64", "ssim_64", "dyn_recon_psnr"] if pixels else []
+    rows = [[name, *(result[name][c] for c in cols)] for name in VARIANTS]
+    blank = [""] * (len(cols) - 2)
+    copy_psnr = [result["copy_psnr_16"], result["copy_psnr_64"], "", ""] if pixels else []
+    rows.append(["copy first frame", result["copy_state_mse_16"], result["copy_state_mse_64"], *blank[:3], *copy_psnr])
+    rows.append(["linear extrapolation", result["linear_state_mse_16"], result["linear_state_mse_64"], *blank])
+    unit = "feature" if result["obs"] != "state" else "state"
+    print(table(rows, ["model", *(c.replace("state_mse", f"{unit} MSE").replace("_", " ") for c in cols)]))
     extra = ["interp_mse", "linear_interp_mse", "backward_16", "backward_copy_16", "rollout64_ms"]
+    extra += (
+        ["ae_psnr", "interp_psnr", "linear_interp_psnr", "backward_psnr_16", "backward_copy_psnr_16"] if pixels else []
+    )
     print(table([[k, result[k]] for k in [*extra, "feature_effective_rank"]], ["", "value"]))
     write_json(args.json, result)
     return 0
@@ -330,7 +339,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         "episodes": float(held),
     }  # fmt: skip
     if world.objective != "discrete":
-        result.update(backward_error(world, test_eps))
+        result.update(backward_error(world, test_eps, frames=frames[-held:] if frames else None))
     if frames:
         from odeplan.evaluate import pixel_scores
 
@@ -411,6 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget; replan: grid")
     p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
     p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
+    p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
+    p.add_argument("--lr", type=_positive_float, default=1e-4, help="world-model: peak learning rate")
     p.add_argument("--out", default=None, help="world-model: run folder")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")

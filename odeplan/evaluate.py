@@ -85,14 +85,19 @@ def latent_ranks(world: ODEWorld, episodes: list[np.ndarray], seed: int = 0) -> 
     }
 
 
-def backward_error(world: ODEWorld, episodes: list[np.ndarray], frames: int = 16, seed: int = 0) -> dict[str, float]:
-    """Receding-horizon backward prediction ``frames`` frames back from a random anchor, against
-    the recorded frame and against copying the anchor."""
+def backward_error(
+    world: ODEWorld, episodes: list[np.ndarray], back: int = 16, seed: int = 0, frames: list[np.ndarray] | None = None
+) -> dict[str, float]:
+    """Receding-horizon backward prediction ``back`` frames back from a random anchor, against
+    the recorded frame and against copying the anchor; with the recorded ``frames`` (and a
+    backbone with a pixel decoder), also in PSNR of the decoded prediction."""
+    from odeplan.backbones.conv import psnr
+
     rng = np.random.default_rng(seed)
     every = max(1, round(0.05 / world.frame_tau))  # frames per re-anchoring step (Δτ ≈ 0.05)
-    steps = max(1, frames // every)
-    model_err, copy_err = [], []
-    for states in episodes:
+    steps = max(1, back // every)
+    model_err, copy_err, model_psnr, copy_psnr = [], [], [], []
+    for i, states in enumerate(episodes):
         if states.shape[0] <= steps * every:
             continue
         anchors = rng.integers(steps * every, states.shape[0], 8)
@@ -102,7 +107,17 @@ def backward_error(world: ODEWorld, episodes: list[np.ndarray], frames: int = 16
         truth = states[anchors - steps * every]
         model_err.extend(((pred - truth) ** 2).mean(axis=(1, 2)).tolist())
         copy_err.extend(((states[anchors] - truth) ** 2).mean(axis=(1, 2)).tolist())
-    return {f"backward_{frames}": float(np.mean(model_err)), f"backward_copy_{frames}": float(np.mean(copy_err))}
+        if frames is not None:
+            with torch.inference_mode():
+                decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
+            real = frames[i][anchors - steps * every]
+            model_psnr.append(psnr(decoded, real))
+            copy_psnr.append(psnr(frames[i][anchors], real))
+    result = {f"backward_{back}": float(np.mean(model_err)), f"backward_copy_{back}": float(np.mean(copy_err))}
+    if model_psnr:
+        result.update({f"backward_psnr_{back}": float(np.mean(model_psnr)),
+                       f"backward_copy_psnr_{back}": float(np.mean(copy_psnr))})  # fmt: skip
+    return result
 
 
 def rollout_ms(world: ODEWorld, tokens: tuple[int, int], frames: int = 64, repeats: int = 20) -> float:

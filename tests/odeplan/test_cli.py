@@ -117,3 +117,26 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     with pytest.raises(SystemExit):
         main(["train", "--data", str(data), "--out", str(run), "--obs", "video"])
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "x"), "--obs", "pixels", "--quiet"]) == 2
+
+
+def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(tmp_path, monkeypatch, capsys):
+    from odeplan import bench_world
+    from odeplan.backbones.conv import ConvConfig
+    from odeplan.backbones.train_conv import train_backbone
+    from sims.collect import collect
+
+    data = tmp_path / "reach.hdf5"
+    collect("reach", 4, data, image_size=16, progress=False)
+    train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
+    monkeypatch.setitem(bench_world.SIZES, "ci", (8, 1, 32, 4, 4, 1))  # a few steps: the plumbing, not quality
+    out = tmp_path / "world.json"
+    argv = ["bench", "world-model", "--data", str(data), "--backbone", str(tmp_path / "conv"), "--lr", "1e-3"]
+    assert main([*argv, "--out", str(tmp_path / "bw"), "--json", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["obs"] == "pixels (conv)" and result["lr"] == 1e-3
+    for name in bench_world.VARIANTS:
+        assert all(isinstance(result[name][k], float) for k in ("psnr_16", "ssim_64", "dyn_recon_psnr")), name
+    for key in ("ae_psnr", "copy_psnr_16", "interp_psnr", "linear_interp_psnr", "backward_psnr_16"):
+        assert 0 < result[key] < 100, key
+    assert "feature MSE 16" in capsys.readouterr().out
+    assert main(["bench", "world-model", "--backbone", str(tmp_path / "conv")]) == 2  # no --data
