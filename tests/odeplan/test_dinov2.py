@@ -96,6 +96,9 @@ def test_world_model_trains_on_cached_dinov2_features_and_checks_the_weights(tmp
     torch.testing.assert_close(s, net.encode(torch.from_numpy(frames)))
     assert world.predict(s, s, torch.tensor([0.0, 0.1])).shape == (2, 2, 256, 32)
     assert PixelBackboneRef(tmp_path / "dino").hash == config["backbone"]["hash"]
+    predict = ["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "6"]
+    assert main([*predict, "--out", str(tmp_path / "p")]) == 0  # no decoder: the latent plot only
+    assert (tmp_path / "p" / "latents.png").exists() and not (tmp_path / "p" / "predict.mp4").exists()
     save_tiny(tmp_path / "dino", registers=2)  # other weights in the same folder
     with pytest.raises(UsageError, match="not the one this model was trained with"):
         ODEWorld.load(run / "checkpoint")
