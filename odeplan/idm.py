@@ -29,6 +29,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,7 +43,41 @@ from odeplan.world import ODEWorld
 MODES = ("sequential", "single", "velocity", "bc")
 IDM_FORMAT = "odeplan.idm"
 PROPRIO_KEYS = ("joint_states", "gripper_states")
-TARGET_DIM = 8  # 7 joint positions [rad] and the gripper opening [m]
+TARGET_DIM = 8  # the default layout: 7 joint positions [rad] and the gripper opening [m]
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    """What the recorded targets are: ``dim`` values, the first ``relative_dims`` of which are
+    learnt relative to the observation ``relative_to`` (its first ``relative_dims`` values).
+
+    The default is the Panda tasks' joint targets relative to the joint positions; an
+    environment that takes other targets (an end-effector position, say) records its own
+    layout in the demonstration file's ``env_args['action_layout']``."""
+
+    dim: int = TARGET_DIM
+    relative_to: str = "joint_states"
+    relative_dims: int = 7
+
+    def __post_init__(self) -> None:
+        if self.dim < 1 or not 0 <= self.relative_dims <= self.dim:
+            raise UsageError(f"action layout needs dim ≥ 1 and 0 ≤ relative_dims ≤ dim, got {self}")
+
+    @staticmethod
+    def of_file(env_args: Mapping[str, object]) -> ActionLayout:
+        """The layout a demonstration file records (the Panda default when it records none)."""
+        raw = env_args.get("action_layout")
+        if raw is None:
+            return ActionLayout()
+        if not isinstance(raw, Mapping):
+            raise UsageError(f"env_args['action_layout'] must be a mapping, got {raw!r}")
+        return ActionLayout(**raw)
+
+    def reference(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The values the relative targets are measured from: (..., relative_dims)."""
+        if self.relative_to not in observation:
+            raise UsageError(f"observation lacks {self.relative_to!r}, which this head's targets are relative to")
+        return np.asarray(observation[self.relative_to], dtype=np.float32)[..., : self.relative_dims]
 
 
 @dataclass(frozen=True)
@@ -107,10 +142,17 @@ class InverseDynamics(nn.Module):
     proprio_mean: torch.Tensor
     proprio_std: torch.Tensor
 
-    def __init__(self, config: IDMConfig, in_dim: int, stats: Mapping[str, np.ndarray | list[float]]) -> None:
+    def __init__(
+        self,
+        config: IDMConfig,
+        in_dim: int,
+        stats: Mapping[str, np.ndarray | list[float]],
+        layout: ActionLayout | None = None,
+    ) -> None:
         super().__init__()
         self.config, self.in_dim = config, int(in_dim)
-        out = TARGET_DIM * (config.subgoals + 1)
+        self.layout = layout or ActionLayout()
+        out = self.layout.dim * (config.subgoals + 1)
         layers: list[nn.Module] = []
         width = in_dim
         for _ in range(config.depth):
@@ -123,12 +165,14 @@ class InverseDynamics(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.net((x - self.in_mean) / self.in_std)
-        return y.view(x.shape[0], self.config.subgoals + 1, TARGET_DIM)
+        return y.view(x.shape[0], self.config.subgoals + 1, self.layout.dim)
 
-    def targets(self, x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """Targets in physical units (B, n + 1, 8); ``q`` (B, 7) the current joint positions."""
+    def targets(self, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        """Targets in physical units (B, n + 1, dim); ``reference`` (B, relative_dims) what the
+        relative part is measured from (the current joint positions for the default layout)."""
         y = self.forward(x) * self.out_std + self.out_mean
-        return torch.cat([y[..., :7] + q.unsqueeze(1), y[..., 7:]], dim=-1)
+        k = self.layout.relative_dims
+        return torch.cat([y[..., :k] + reference.unsqueeze(1), y[..., k:]], dim=-1)
 
     def stats(self) -> dict[str, list[float]]:
         names = ("in_mean", "in_std", "out_mean", "out_std", "proprio_mean", "proprio_std")
@@ -182,19 +226,21 @@ def plan_features(
         return with_observation(z.flatten(1)), z
 
 
-def labels(actions: np.ndarray, timestamps: np.ndarray, q: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
-    """Recorded targets at t + offsets for every frame t, joint part relative to q_t: (T, L, 8)."""
+def labels(actions: np.ndarray, timestamps: np.ndarray, reference: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
+    """Recorded targets at t + offsets for every frame t, the first ``reference.shape[1]``
+    values relative to ``reference`` at t (the joint positions by default): (T, L, dim)."""
     t = timestamps[:, None] + offsets_s[None, :]
     out = np.stack([np.interp(t, timestamps, actions[:, d]) for d in range(actions.shape[1])], axis=-1)
-    out[..., :7] -= q[:, None, :7]
+    out[..., : reference.shape[1]] -= reference[:, None, :]
     return out.astype(np.float32)
 
 
-def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress: bool = True) -> dict[str, np.ndarray]:
+def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress: bool = True) -> dict[str, Any]:
     """Inputs, labels and current joint positions of every frame of every episode in ``path``."""
     from odeplan.data import EpisodeReader
 
     reader = EpisodeReader(path)
+    layout = ActionLayout.of_file(reader.env_args)
     xs, ys, ps = [], [], []
     for episode in tqdm(reader.episodes(), total=len(reader), desc="plans", disable=not progress):
         if not episode.goal:
@@ -205,8 +251,12 @@ def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress
         p = proprio(episode.obs)
         xs.append(np.concatenate([feats.numpy(), p], axis=1))
         ps.append(p)
-        ys.append(labels(episode.actions, episode.timestamps, p, config.taus * world.horizon_s))
-    return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps)}
+        if episode.actions.shape[1] != layout.dim:
+            raise UsageError(f"{path}: actions have {episode.actions.shape[1]} values, its layout says {layout.dim}")
+        ref = layout.reference(episode.obs)
+        ys.append(labels(episode.actions, episode.timestamps, ref, config.taus * world.horizon_s))
+    return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps),
+            "layout": dataclasses.asdict(layout)}  # fmt: skip
 
 
 def train_idm(
@@ -233,7 +283,7 @@ def train_idm(
         "proprio_std": np.maximum(dataset["proprio"].std(0), 1e-3),
     }
     torch.manual_seed(train.seed)
-    net = InverseDynamics(config, x.shape[1], stats)
+    net = InverseDynamics(config, x.shape[1], stats, ActionLayout(**dataset["layout"]))
     target = (y - net.out_mean) / net.out_std
     held = torch.zeros(len(x), dtype=torch.bool)
     held[torch.randperm(len(x))[: max(1, len(x) // 20)]] = True
@@ -273,6 +323,7 @@ def save_idm(net: InverseDynamics, directory: Path, world_dir: str | Path, train
     config = {
         "idm": dataclasses.asdict(net.config),
         "in_dim": net.in_dim,
+        "layout": dataclasses.asdict(net.layout),
         "stats": net.stats(),
         "train": dataclasses.asdict(train),
         "world_hash": world_hash(world_dir),
@@ -289,7 +340,8 @@ def load_idm(directory: str | Path, world_dir: str | Path | None = None) -> Inve
         raise checkpoint.CheckpointError(
             f"the inverse-dynamics head at {directory} was trained on another world model than {world_dir}"
         )
-    net = InverseDynamics(idm_config, config["in_dim"], config["stats"])
+    layout = ActionLayout(**config["layout"]) if "layout" in config else ActionLayout()
+    net = InverseDynamics(idm_config, config["in_dim"], config["stats"], layout)
     net.load_state_dict(weights)
     net.eval()
     return net

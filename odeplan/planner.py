@@ -68,7 +68,8 @@ class Plan:
     """time [s]: when its observation was taken; times (L,) [s]: the instants of the
     targets; taus (L,): the same as τ after the observation; latents (B, L', K, D): the
     current latent and the subgoals the head read (empty for the behaviour-cloning head); targets
-    (B, L, 8): joint positions [rad] and gripper opening [m]; decoded: subgoal tokens
+    (B, L, dim) in the head's action layout (joint positions [rad] and gripper opening [m] for the Panda
+    tasks); decoded: subgoal tokens
     (B, L', N, C) when asked for; timing_ms: encode, integrate, decode,
     inverse_dynamics and total; ready: when it takes effect [s]."""
 
@@ -90,7 +91,7 @@ class Plan:
         return (1 - a) * self.targets[:, i] + a * self.targets[:, i + 1]
 
     def target_at(self, t: float) -> np.ndarray:
-        """Targets (B, 8) at time t [s]."""
+        """Targets (B, dim) at time t [s]."""
         own = self.own_target(t)
         if self.previous is None or self.blend_s <= 0 or t >= self.ready + self.blend_s:
             return own
@@ -159,7 +160,8 @@ class Planner:
                 decoded = self.world.model.decode(latents.flatten(0, 1), anchors).view(b, n, *s.shape[1:])
         decoded_at = _time.perf_counter()
         with torch.inference_mode():
-            targets = self.idm.targets(torch.cat([feats, p], dim=1), p[:, :7]).numpy().astype(np.float64)
+            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(s.shape[0], -1)
+            targets = self.idm.targets(torch.cat([feats, p], dim=1), ref).numpy().astype(np.float64)
         end = _time.perf_counter()
         taus = shift + self.idm.config.taus
         timing = {
@@ -236,7 +238,8 @@ class Planner:
             goal = self.goal.expand(z.shape[0], *self.goal.shape[1:])
             context = context_features(cfg, self.world.tokens(observation), goal)
             x = torch.cat([*context, latents.flatten(1), p], dim=1)
-            targets = self.idm.targets(x, p[:, :7]).numpy().astype(np.float64)
+            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(z.shape[0], -1)
+            targets = self.idm.targets(x, ref).numpy().astype(np.float64)
         total = (_time.perf_counter() - start) * 1e3
         timing = {"encode": 0.0, "integrate": 0.0, "decode": 0.0, "inverse_dynamics": total, "total": total}
         plan_taus = shift_s / horizon + cfg.taus
@@ -247,7 +250,7 @@ class Planner:
             self.active, self.pending = self.pending, None
 
     def target(self, time: float) -> np.ndarray:
-        """Targets (B, 8) at ``time`` [s] from the plan in force (call ``step`` first)."""
+        """Targets (B, dim) at ``time`` [s] from the plan in force (call ``step`` first)."""
         self._activate(time)
         if self.active is None:
             raise UsageError("no plan yet: call step(observation, time) first")

@@ -9,7 +9,7 @@ import torch
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
-from odeplan.idm import IDMConfig, IDMTrainConfig, InverseDynamics, labels, load_idm, save_idm
+from odeplan.idm import ActionLayout, IDMConfig, IDMTrainConfig, InverseDynamics, labels, load_idm, save_idm
 from odeplan.planner import Plan, Planner, PlannerConfig
 from odeplan.ptflow import ModelConfig, PTFlow
 from odeplan.world import ODEWorld
@@ -50,13 +50,25 @@ def observation(batch: int | None = None, seed: int = 0) -> dict[str, np.ndarray
 def test_labels_interpolate_recorded_targets_and_hold_after_the_end():
     t = np.arange(5) * 0.05
     actions = np.stack([np.full(8, k, dtype=float) for k in range(5)])  # target k at frame k
-    q = np.zeros((5, 9))
+    q = np.zeros((5, 7))
     y = labels(actions, t, q, np.array([0.0, 0.025, 0.1, 1.0]))
     assert y.shape == (5, 4, 8)
     np.testing.assert_allclose(y[0, :, 0], [0.0, 0.5, 2.0, 4.0])  # halfway between frames; held at the end
     np.testing.assert_allclose(y[4, :, 3], [4.0, 4.0, 4.0, 4.0])
-    q[:, :7] = 1.0
-    assert labels(actions, t, q, np.array([0.0]))[2, 0, 0] == pytest.approx(1.0)  # joints relative to q_t
+    q[:] = 1.0
+    y = labels(actions, t, q, np.array([0.0]))
+    assert y[2, 0, 0] == pytest.approx(1.0) and y[2, 0, 7] == pytest.approx(2.0)  # joints relative to q_t, gripper not
+
+
+def test_action_layout_of_a_file_and_its_reference():
+    assert ActionLayout.of_file({}) == ActionLayout(8, "joint_states", 7)  # files that record none: Panda joints
+    layout = ActionLayout.of_file({"action_layout": {"dim": 4, "relative_to": "ee_pos", "relative_dims": 3}})
+    ref = layout.reference({"ee_pos": np.ones((6, 3)), "joint_states": np.zeros((6, 7))})
+    assert ref.shape == (6, 3) and ref.dtype == np.float32
+    with pytest.raises(UsageError, match="lacks 'ee_pos'"):
+        layout.reference({"joint_states": np.zeros(7)})
+    with pytest.raises(UsageError, match="relative_dims ≤ dim"):
+        ActionLayout(dim=2, relative_dims=3)
 
 
 def test_config_errors_name_the_bad_value():
