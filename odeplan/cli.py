@@ -19,6 +19,25 @@ from odeplan.exceptions import OdeplanError, UsageError
 TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
 
 
+def _task(text: str) -> str:
+    """One of the project's tasks, or any Meta-World task as ``metaworld:<name>-v3``."""
+    if text in TASK_CHOICES:
+        return text
+    if text.startswith("metaworld:"):
+        from sims.exceptions import SimError
+        from sims.metaworld import check_task
+
+        try:
+            check_task(text)
+        except SimError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+        return text
+    raise argparse.ArgumentTypeError(
+        f"unknown task {text!r}; expected one of {', '.join(TASK_CHOICES)} "
+        "or metaworld:<task>-v3 (e.g. metaworld:push-v3)"
+    )
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -400,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("collect", help="record scripted-expert demonstrations to HDF5")
-    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--task", type=_task, default="push", help="push, pickplace, reach, drawer or metaworld:<task>-v3")
     p.add_argument("--episodes", type=_positive_int, default=200, help="episodes the file should hold")
     p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
     p.add_argument("--image-size", type=_image_size, default=64)
@@ -494,7 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train_idm)
 
     p = sub.add_parser("run", help="closed-loop episodes: planner, baselines or the expert, with figures")
-    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--task", type=_task, default="push", help="push, pickplace, reach, drawer or metaworld:<task>-v3")
     p.add_argument("--policy", choices=("planner", "bc", "expert", "open-loop"), default="planner")
     p.add_argument("--episodes", type=_positive_int, default=50)
     p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")

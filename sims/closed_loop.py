@@ -347,6 +347,10 @@ def run(
     progress: bool = True, **planner_kw: Any,
 ) -> dict[str, Any]:  # fmt: skip
     """Closed-loop episodes on seeds ``seed …``; returns the summary with per-episode records."""
+    if task.startswith("metaworld:"):
+        from sims import metaworld
+
+        return metaworld.run(task, policy, episodes, seed, checkpoint, mode, video, progress, **planner_kw)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
     obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)

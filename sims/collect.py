@@ -136,6 +136,10 @@ def collect(
 
     Attempt j uses seed ``seed + j``; failed attempts are skipped unless
     ``keep_failures``. Returns a summary (episodes in the file, attempts, successes)."""
+    if task.startswith("metaworld:"):  # Meta-World records at its own control rate (80 Hz)
+        from sims import metaworld
+
+        return metaworld.collect(task, episodes, out, image_size, seed, keep_failures, max_attempts, progress)
     env = TargetTracking(PandaEnv(task, image_size=image_size), frame_rate=frame_rate)
     writer = EpisodeWriter(
         out,

@@ -1,0 +1,416 @@
+"""Meta-World tasks behind the project's observation layout: ``metaworld:<task>-v3``.
+
+Any Meta-World v3 task (its Sawyer arm, its scripted expert, its own success test)
+becomes an environment odeplan can record, train on and plan in, without forking
+Meta-World:
+
+- observations: ``joint_states`` (the Sawyer's 7 joint positions right_j0…6, passive
+  under the mocap weld but real), ``gripper_states`` (the two finger joints),
+  ``ee_pos`` (the hand's position, what the mocap moves), ``object_state`` (Meta-World's
+  object positions and orientations and its goal position) and, when ``image_size``
+  > 0, ``agentview_rgb`` from the 'corner' camera (rotated by 180°: Meta-World's corner
+  camera is mounted upside down), rendered with shadows and reflections off;
+- targets (the action): the hand's position target [m] and the gripper command in
+  [−1, 1] (−1 open, 1 closed). A target is turned into Meta-World's own mocap action,
+  ``(target − hand) / action_scale`` clipped to [−1, 1] — way (a) of driving the arm;
+  the scripted expert's actions are recorded in the same form, so the inverse-dynamics
+  head learns hand targets relative to the hand (``ACTION_LAYOUT``);
+- seeds: episode ``seed`` draws the object and goal positions from Meta-World's own
+  random reset space with that seed (reproducible);
+- the goal observation is the state (and frame) the scripted expert reaches from the
+  same seed, a few steps after Meta-World reports success — privileged, as the goal
+  images of the project's own tasks are.
+
+Needs the optional extra: ``pip install -e ".[metaworld]"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+
+from sims.env import Goal, Renderer
+from sims.exceptions import InvalidActionError, SimError, UnknownTaskError
+
+PREFIX = "metaworld:"
+CAMERA = "corner"
+ACTION_LAYOUT = {"dim": 4, "relative_to": "ee_pos", "relative_dims": 3}
+GOAL_SETTLE_STEPS = 5  # steps the expert keeps acting after success before the goal is taken
+MAX_STEPS = 500  # Meta-World's own episode length (6.25 s at 80 Hz)
+
+
+def is_metaworld(task: str) -> bool:
+    return task.startswith(PREFIX)
+
+
+def _environments() -> dict[str, Any]:
+    try:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    except ImportError as e:
+        raise SimError('Meta-World tasks need the metaworld package: pip install -e ".[metaworld]"') from e
+    return dict(ALL_V3_ENVIRONMENTS)
+
+
+def task_names() -> list[str]:
+    """Every Meta-World v3 task, as ``metaworld:<name>``."""
+    return [PREFIX + name for name in _environments()]
+
+
+def check_task(task: str) -> str:
+    """The Meta-World name of ``metaworld:<name>``; a clear error for an unknown one."""
+    name = task.removeprefix(PREFIX)
+    known = _environments()
+    if name not in known:
+        close = [k for k in known if name.split("-")[0] in k][:5]
+        hint = f" (did you mean {', '.join(PREFIX + k for k in close)}?)" if close else ""
+        raise UnknownTaskError(
+            f"unknown Meta-World task {task!r}{hint}; there are {len(known)} tasks, e.g. metaworld:push-v3"
+        )
+    return name
+
+
+class MetaWorldEnv:
+    """One Meta-World task; ``reset(seed)`` → observation dict, ``step(target)``; ``goal`` after reset."""
+
+    def __init__(self, task: str, image_size: int = 64, max_steps: int = MAX_STEPS) -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        self.name = check_task(task)
+        self.task = PREFIX + self.name
+        self.env = _environments()[self.name]()
+        self.env._partially_observable = False  # the goal position is part of the observation
+        self.env.__dict__.pop("sawyer_observation_space", None)  # its bounds (cached) clip the goal otherwise
+        self.env._set_task_called = True
+        self.env.max_path_length = max_steps
+        self.max_steps = max_steps
+        self.policy = ENV_POLICY_MAP[self.name]()  # type: ignore[abstract]
+        self.image_size = image_size
+        self.renderer = Renderer(self.env.model, image_size, CAMERA) if image_size else None
+        self.dt = float(self.env.dt)  # 5 physics steps of 2.5 ms
+        self.frame_rate = 1.0 / self.dt
+        self.instruction = f"{self.name.removesuffix('-v3').replace('-', ' ')} (Meta-World)"
+        self.goal: Goal | None = None
+        self.steps = 0
+        self._raw = np.zeros(39)
+
+    @property
+    def time(self) -> float:
+        return self.steps * self.dt
+
+    @property
+    def model(self) -> Any:
+        return self.env.model
+
+    @property
+    def data(self) -> Any:
+        return self.env.data
+
+    # --- episodes -----------------------------------------------------------------
+    def _reset_raw(self, seed: int) -> np.ndarray:
+        env = self.env
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env.seed(int(seed))
+        raw, _ = env.reset()
+        env._freeze_rand_vec = True
+        self.steps = 0
+        self._raw = np.asarray(raw, dtype=np.float64)
+        return self._raw
+
+    def reset(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start episode ``seed``; first runs the scripted expert from it to find the goal."""
+        with self._quiet():
+            self.goal = self._expert_goal(seed)
+            self._reset_raw(seed)
+        return self.observe(), {"seed": seed}
+
+    def _expert_goal(self, seed: int) -> Goal:
+        raw = self._reset_raw(seed)
+        settle: int | None = None  # steps left once Meta-World reports success
+        for _ in range(self.max_steps - 1):
+            raw, _, _, truncated, info = self.env.step(self.policy.get_action(raw))
+            self.steps += 1
+            if settle is None and info["success"]:
+                settle = GOAL_SETTLE_STEPS
+            elif settle is not None:
+                settle -= 1
+            if settle == 0 or truncated:
+                break
+        self._raw = np.asarray(raw, dtype=np.float64)
+        obs = self.observe()
+        image = obs.pop("agentview_rgb", None)
+        return Goal(image, obs, self.instruction)
+
+    def step(self, target: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Follow ``target`` (hand position [m], gripper command) for one step of 12.5 ms.
+
+        terminated: Meta-World's success test; truncated: its episode length reached."""
+        target = np.asarray(target, dtype=np.float64)
+        if target.shape != (4,) or not np.all(np.isfinite(target)):
+            raise InvalidActionError(f"a Meta-World target is 4 finite values (hand xyz [m], gripper), got {target}")
+        with self._quiet():
+            raw, reward, _, truncated, info = self.env.step(self.action(target).astype(np.float32))
+        self.steps += 1
+        self._raw = np.asarray(raw, dtype=np.float64)
+        return self.observe(), float(reward), bool(info["success"]), bool(truncated), dict(info)
+
+    def action(self, target: np.ndarray) -> np.ndarray:
+        """Meta-World's mocap action (4,) in [−1, 1] that moves the hand toward ``target``."""
+        delta = (target[:3] - self._raw[:3]) / self.env.action_scale
+        return np.clip(np.concatenate([delta, target[3:4]]), -1.0, 1.0)
+
+    def expert_target(self) -> np.ndarray:
+        """The scripted expert's action at the current state, as a target (the recorded form)."""
+        with self._quiet():
+            a = np.clip(self.policy.get_action(self._raw), -1.0, 1.0)
+        return np.concatenate([self._raw[:3] + a[:3] * self.env.action_scale, a[3:4]])
+
+    def observe(self) -> dict[str, np.ndarray]:
+        raw, qpos = self._raw, self.env.data.qpos
+        obs = {
+            "joint_states": qpos[:7].astype(np.float64).copy(),
+            "gripper_states": qpos[7:9].astype(np.float64).copy(),
+            "ee_pos": raw[:3].copy(),
+            "object_state": np.concatenate([raw[3:18], raw[36:39]]),  # gripper gap, objects, goal
+        }
+        if self.renderer is not None:
+            obs["agentview_rgb"] = self.renderer(self.env.data)[::-1, ::-1].copy()
+        return obs
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.env.close()
+
+    @staticmethod
+    @contextmanager
+    def _quiet() -> Iterator[None]:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Meta-World's observation-space and gain warnings, every step
+            yield
+
+
+def env_args(env: MetaWorldEnv) -> dict[str, Any]:
+    return {
+        "env_name": env.task,
+        "type": "metaworld",
+        "env_kwargs": {"task": env.task, "image_size": env.image_size},
+        "frame_rate": env.frame_rate,
+        "action": "hand position target [m] (3) and gripper command in [-1, 1], sent as Meta-World's mocap action",
+        "action_layout": ACTION_LAYOUT,
+    }
+
+
+def rollout(env: MetaWorldEnv, seed: int, policy: Any = None) -> Any:
+    """One episode from ``seed`` at Meta-World's control rate (80 Hz), the scripted expert
+    driving unless ``policy`` (observation dict → target (4,)) is given; ends at Meta-World's
+    success or its episode length, the final observation recorded too."""
+    from sims.recorder import Episode
+
+    obs, _ = env.reset(seed)
+    goal = env.goal
+    assert goal is not None
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    actions, rewards, dones, times, states = [], [], [], [], []
+    success = False
+    while True:
+        target = env.expert_target() if policy is None else np.asarray(policy(obs), dtype=np.float64)
+        for k, v in obs.items():
+            rows[k].append(v)
+        times.append(env.time)
+        states.append(np.concatenate([env.data.qpos, env.data.qvel]))
+        actions.append(target)
+        obs, reward, success, truncated, _ = env.step(target)
+        rewards.append(reward)
+        dones.append(success)
+        if success or truncated:
+            break
+    for k, v in obs.items():
+        rows[k].append(v)
+    times.append(env.time)
+    states.append(np.concatenate([env.data.qpos, env.data.qvel]))
+    actions.append(actions[-1])
+    rewards.append(rewards[-1])
+    dones.append(True)
+    goal_obs = dict(goal.state)
+    if goal.image is not None:
+        goal_obs["agentview_rgb"] = goal.image
+    return Episode(
+        obs={k: np.stack(v) for k, v in rows.items()},
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        dones=np.asarray(dones, dtype=np.uint8),
+        timestamps=np.asarray(times, dtype=np.float64),
+        states=np.stack(states),
+        goal=goal_obs,
+        seed=seed,
+        success=bool(success),
+    )
+
+
+def collect(
+    task: str, episodes: int, out: Any, image_size: int = 64, seed: int = 0, keep_failures: bool = False,
+    max_attempts: int | None = None, progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Record ``episodes`` scripted-expert demonstrations of a Meta-World task into ``out``
+    (resumes a partial file, as ``sims.collect.collect`` does for the project's own tasks)."""
+    from tqdm import tqdm
+
+    from sims.recorder import EpisodeWriter
+
+    env = MetaWorldEnv(task, image_size=image_size)
+    writer = EpisodeWriter(out, env_args(env), {"language_instruction": env.instruction, "task": env.task})
+    attempts = successes = 0
+    next_seed = max([seed - 1, *writer.seeds]) + 1
+    limit = max_attempts if max_attempts is not None else 3 * episodes + 10
+    bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"collect {task}", disable=not progress)
+    try:
+        while writer.count < episodes and attempts < limit:
+            episode = rollout(env, next_seed)
+            attempts += 1
+            next_seed += 1
+            successes += episode.success
+            if episode.success or keep_failures:
+                writer.add(episode)
+                bar.update(1)
+            bar.set_postfix(success=f"{successes}/{attempts}")
+    finally:
+        bar.close()
+        total = writer.close()
+        env.close()
+    return {"episodes": total, "attempts": attempts, "successes": successes, "path": str(out)}
+
+
+class ExpertDriver:
+    """Meta-World's scripted expert at every control step (the oracle), as a closed-loop driver."""
+
+    name = "expert"
+
+    def __init__(self, env: MetaWorldEnv) -> None:
+        self.env = env
+
+    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
+        pass
+
+    def due(self, time: float) -> bool:
+        return False
+
+    def step(self, obs: dict[str, np.ndarray], time: float) -> None:
+        pass
+
+    def target(self, time: float) -> np.ndarray:
+        return self.env.expert_target()
+
+    def report(self) -> dict[str, Any]:
+        return {}
+
+    def defer(self, time: float) -> None:
+        pass
+
+
+def run_episode(env: MetaWorldEnv, driver: Any, seed: int, keep_frames: bool = False) -> Any:
+    """One closed-loop episode of a Meta-World task (way (a): hand targets through its mocap
+    action); never raises on a driver fault (the last good target is held, the fault counted)."""
+    import time as _time
+    from collections import Counter
+
+    from sims.closed_loop import EpisodeResult, _fault
+
+    obs, _ = env.reset(seed)
+    assert env.goal is not None
+    faults: list[str] = []
+    last = np.concatenate([obs["ee_pos"], [-1.0]])  # hold the hand where it is, gripper open
+    lo = np.concatenate([env.env.mocap_low, [-1.0]])
+    hi = np.concatenate([env.env.mocap_high, [1.0]])
+    try:
+        driver.reset(obs, env.goal)
+    except Exception as err:
+        _fault(faults, f"reset: {type(err).__name__}: {err}")
+    errors: list[float] = []
+    frames: list[np.ndarray] = []
+    success, success_time = False, None
+    start = _time.perf_counter()
+    while True:
+        t = env.time
+        if driver.due(t):
+            try:
+                driver.step(obs, t)
+            except Exception as err:
+                _fault(faults, f"driver at {t:.3f} s: {type(err).__name__}: {err}")
+                driver.defer(t)
+        try:
+            target = np.asarray(driver.target(t), dtype=np.float64)
+            if target.shape != (4,) or not np.all(np.isfinite(target)):
+                raise ValueError(f"targets must be 4 finite values, got {target}")
+            last = np.clip(target, lo, hi)
+        except Exception as err:
+            _fault(faults, f"target at {t:.3f} s: {type(err).__name__}: {err}")
+        errors.append(float(np.linalg.norm(last[:3] - obs["ee_pos"])))
+        obs, _, success, truncated, _ = env.step(last)
+        if keep_frames and "agentview_rgb" in obs:
+            frames.append(obs["agentview_rgb"])
+        if success:
+            success_time = env.time
+            break
+        if truncated:
+            break
+    report = driver.report()
+    return EpisodeResult(
+        seed, bool(success), success_time, env.time, _time.perf_counter() - start,
+        float(np.mean(errors)) if errors else 0.0, Counter(), 0, len(faults), [f for f in faults if f],
+        list(report.get("replan_ms", [])), int(report.get("missed_deadlines", 0)), frames,
+    )  # fmt: skip
+
+
+def run(
+    task: str, policy: str = "planner", episodes: int = 50, seed: int = 1000, checkpoint: Any = None,
+    mode: str = "sequential", video: str | None = None, progress: bool = True, **planner_kw: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """``odeplan run`` for a Meta-World task: the same drivers and summary as the Panda tasks.
+    tracking_error_rad is, here, the mean distance [m] from the hand to its target."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from sims.closed_loop import POLICIES, PlannerDriver, checkpoint_obs, summarise, write_video
+
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    if policy != "expert" and checkpoint is None:
+        raise FileNotFoundError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
+    obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)
+    env = MetaWorldEnv(task, image_size=64 if (obs_kind == "pixels" or video) else 0)
+    try:
+        driver: Any
+        if policy == "expert":
+            driver = ExpertDriver(env)
+        else:
+            from odeplan.planner import Planner, PlannerConfig
+
+            root = Path(checkpoint)
+            head = root / ("bc" if policy == "bc" else f"idm-{mode}")
+            if not head.exists():
+                raise FileNotFoundError(f"no head for policy {policy!r} at {head} (make one with odeplan train-idm)")
+            config = PlannerConfig(open_loop=policy == "open-loop", **planner_kw)
+            driver = PlannerDriver(Planner.load(root / "world", head, config), policy)
+        results = []
+        bar = tqdm(range(episodes), desc=f"{policy} {task}", disable=not progress)
+        for k in bar:
+            results.append(run_episode(env, driver, seed + k, keep_frames=bool(video)))
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+        frames = [f for r in results for f in (r.frames + r.frames[-1:] * 10)]
+        if video and frames:
+            write_video(video, frames, fps=env.frame_rate / 2)
+    finally:
+        env.close()
+    return {
+        "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
+        "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
+        **summarise(results), "video": video, "episodes_detail": [r.record() for r in results],
+    }  # fmt: skip

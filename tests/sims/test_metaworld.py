@@ -1,0 +1,137 @@
+"""Meta-World tasks through the project's layout: seeds, targets, the expert, the closed loop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
+
+from sims.exceptions import InvalidActionError, UnknownTaskError
+from sims.metaworld import ACTION_LAYOUT, MetaWorldEnv, check_task, run_episode, task_names
+
+
+@pytest.fixture(scope="module")
+def push():
+    env = MetaWorldEnv("metaworld:push-v3", image_size=0)
+    yield env
+    env.close()
+
+
+def test_every_metaworld_task_is_named_and_unknown_ones_get_a_hint():
+    names = task_names()
+    assert len(names) == 50 and "metaworld:drawer-open-v3" in names
+    with pytest.raises(UnknownTaskError, match=r"unknown Meta-World task 'metaworld:pushh-v3'"):
+        check_task("metaworld:pushh-v3")
+    with pytest.raises(UnknownTaskError, match=r"did you mean .*metaworld:drawer-open-v3"):
+        check_task("metaworld:drawer-v3")
+
+
+def test_seeds_reproduce_the_scene_and_differ_between_them(push):
+    a, _ = push.reset(3)
+    b, _ = push.reset(3)
+    c, _ = push.reset(4)
+    np.testing.assert_array_equal(a["object_state"], b["object_state"])
+    assert not np.allclose(a["object_state"], c["object_state"])
+    assert a["joint_states"].shape == (7,) and a["gripper_states"].shape == (2,) and a["ee_pos"].shape == (3,)
+
+
+def test_expert_targets_round_trip_to_its_actions_and_solve_the_task(push):
+    obs, _ = push.reset(5)
+    target = push.expert_target()
+    delta = (target[:3] - obs["ee_pos"]) / push.env.action_scale
+    np.testing.assert_allclose(push.action(target), np.clip(np.r_[delta, target[3]], -1, 1))
+    goal = push.goal
+    assert goal is not None and goal.state["object_state"].shape == obs["object_state"].shape
+    for _ in range(push.max_steps):
+        obs, _, success, truncated, _ = push.step(push.expert_target())
+        if success or truncated:
+            break
+    assert success  # Meta-World's own success test
+    # the recorded goal is where the expert took the object: near where it ends now
+    np.testing.assert_allclose(goal.state["object_state"][1:4], obs["object_state"][1:4], atol=0.03)
+    with pytest.raises(InvalidActionError, match="4 finite values"):
+        push.step(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_frames_are_64_pixels_and_the_goal_has_one():
+    env = MetaWorldEnv("metaworld:reach-v3", image_size=32)
+    try:
+        obs, _ = env.reset(0)
+        assert obs["agentview_rgb"].shape == (32, 32, 3) and obs["agentview_rgb"].dtype == np.uint8
+        assert env.goal is not None and env.goal.image is not None and env.goal.image.shape == (32, 32, 3)
+    finally:
+        env.close()
+
+
+class _Faulty:
+    name = "faulty"
+
+    def __init__(self, fail: str) -> None:
+        self.fail = fail
+
+    def reset(self, obs, goal):
+        pass
+
+    def due(self, time):
+        return True
+
+    def step(self, obs, time):
+        if self.fail == "step":
+            raise RuntimeError("planner crashed")
+
+    def target(self, time):
+        return np.full(4, np.nan) if self.fail == "nan" else np.zeros(4)
+
+    def report(self):
+        return {}
+
+    def defer(self, time):
+        pass
+
+
+@pytest.mark.parametrize("fail", ["step", "nan"])
+def test_closed_loop_never_raises_on_a_faulty_driver(fail):
+    env = MetaWorldEnv("metaworld:reach-v3", image_size=0, max_steps=30)
+    try:
+        result = run_episode(env, _Faulty(fail), seed=0)
+    finally:
+        env.close()
+    assert result.faults == 30 and not result.success and result.duration == pytest.approx(30 * env.dt)
+    assert result.fault_messages[0]
+
+
+def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
+    from odeplan.cli import main
+    from odeplan.data import EpisodeReader
+
+    data = tmp_path / "reach.hdf5"
+    assert main(["collect", "--task", "metaworld:reach-v3", "--episodes", "4", "--out", str(data), "--image-size",
+                 "0", "--quiet"]) == 0  # fmt: skip
+    reader = EpisodeReader(data)
+    assert len(reader) == 4 and reader.env_args["action_layout"] == ACTION_LAYOUT and reader.fps == 80.0
+    episode = reader.episode(0)
+    assert episode.success and episode.actions.shape == (len(episode), 4) and "ee_pos" in episode.goal
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "wm"), "--size", "ci", "--steps", "20",
+                 "--quiet"]) == 0  # fmt: skip
+    ck = tmp_path / "ck"
+    for mode, folder in (("sequential", "idm-sequential"), ("bc", "bc")):
+        out = tmp_path / mode
+        assert main(["train-idm", "--world", str(tmp_path / "wm" / "checkpoint"), "--data", str(data), "--out",
+                     str(out), "--mode", mode, "--steps", "20", "--quiet"]) == 0  # fmt: skip
+        (ck / folder).mkdir(parents=True)
+        for name in ("config.json", "model.safetensors"):
+            (ck / folder / name).write_bytes((out / "checkpoint" / name).read_bytes())
+    (ck / "world").mkdir()
+    for name in ("config.json", "model.safetensors"):
+        (ck / "world" / name).write_bytes((tmp_path / "wm" / "checkpoint" / name).read_bytes())
+    report = tmp_path / "run.json"
+    argv = ["run", "--task", "metaworld:reach-v3", "--checkpoint", str(ck), "--episodes", "1", "--seed", "1000"]
+    assert main([*argv, "--json", str(report), "--quiet"]) == 0
+    summary = json.loads(report.read_text())
+    assert summary["episodes"] == 1 and summary["faults"] == 0  # deadlines depend on the machine's load: not here
+    assert summary["episodes_detail"][0]["replans"] >= 2  # it replanned, every 0.125 s
+    with pytest.raises(SystemExit):
+        main(["run", "--task", "metaworld:nope-v3"])
