@@ -407,8 +407,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 
     summary = run_demo(
-        args.task, args.episodes, video=args.video, seed=args.seed, checkpoint=args.checkpoint, progress=not args.quiet
-    )
+        args.task, args.episodes, video=args.video, seed=args.seed, checkpoint=args.checkpoint,
+        progress=not args.quiet, mode=args.mode,
+    )  # fmt: skip
     print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
     write_json(args.json, summary)
     return 0
@@ -528,7 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", choices=TASK_CHOICES, default="push")
     p.add_argument("--episodes", type=_positive_int, default=3)
     p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-sequential/ (default: shipped)")
+    p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-<mode>/ (default: shipped)")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity")
     p.add_argument("--video", default="runs/demo.mp4")
     p.add_argument("--json", default="runs/demo.json")
     p.add_argument("--quiet", action="store_true")

@@ -16,13 +16,15 @@ from sims.closed_loop import run
 
 def run_demo(
     task: str = "push", episodes: int = 3, video: str | None = "runs/demo.mp4", seed: int = 1000,
-    checkpoint: str | None = None, progress: bool = True,
+    checkpoint: str | None = None, progress: bool = True, mode: str = "velocity",
 ) -> dict[str, Any]:  # fmt: skip
+    """``mode``: how the head reads the plan; the velocity-conditioned head measured best on
+    both shipped tasks (README), so the demo uses it."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one core plans; small models gain nothing from more
     try:
-        return run(task, "planner", episodes, seed, checkpoint, video=video, progress=progress)
+        return run(task, "planner", episodes, seed, checkpoint, mode=mode, video=video, progress=progress)
     finally:
         torch.set_num_threads(threads)

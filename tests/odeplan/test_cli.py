@@ -39,6 +39,7 @@ def test_demo_plans_with_the_shipped_checkpoint_and_writes_video_and_summary(tmp
     assert code == 0 and video.stat().st_size > 1000
     result = json.loads(summary.read_text())
     assert result["policy"] == "planner" and result["task"] == "push" and result["obs"] == "state"
+    assert result["mode"] == "velocity"
     assert result["limit_violations"] == 0 and result["faults"] == 0
     assert result["replan_ms_p50"] > 0 and result["episodes_detail"][0]["replans"] > 10
 
