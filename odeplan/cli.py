@@ -125,6 +125,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what == "world-model":
         return _bench_world(args)
+    if args.what == "suite":
+        return _bench_suite(args)
     if args.what == "replan":
         return _bench_replan(args)
     if args.what == "tracker":
@@ -153,55 +155,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from odeplan.bench_world import SIZES
-    from odeplan.evaluate import prediction_errors, reconstruction_error
-    from odeplan.ptflow import LossConfig, ModelConfig
-    from odeplan.train import TrainConfig, Trainer, sampler_for, state_episodes
-    from odeplan.world import ODEWorld
+    from odeplan.train import train_world_model
 
-    latent, depth, hidden, steps, batch, warmup = SIZES[args.size]
-    steps = args.steps or steps
-    frames: list[Any] = []
-    if args.obs == "pixels":
-        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
-
-        if not args.backbone:
-            raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
-        net, episodes, stamps = pixel_episodes(args.data, args.backbone, progress=not args.quiet)
-        backbone: Any = PixelBackboneRef(args.backbone, net)
-        if net.has_decoder:  # PSNR and SSIM of decoded frames; DINOv2 is scored in feature space only
-            frames = episode_frames(args.data)[0]
-    else:
-        backbone, episodes, stamps = state_episodes(args.data)
-    held_out = max(1, len(episodes) // 10)
-    train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
-    train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
-    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=args.seed, lr=args.lr)
-    trainer = Trainer(
-        ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
-        LossConfig(jvp=args.jvp, stop_gradient=not args.no_stop_gradient),
-        config,
-        backbone,
-        sampler_for(config, train_eps, train_ts),
-        Path(args.out),
-    )
-    if args.resume:
-        trainer.resume(Path(args.out) / "checkpoint")
-    trainer.run(progress=not args.quiet)
-    if trainer.rank != 0:  # under torchrun only rank 0 evaluates and writes
+    result = train_world_model(
+        args.data, args.out, size=args.size, steps=args.steps, lr=args.lr, seed=args.seed, obs=args.obs,
+        backbone_dir=args.backbone, jvp=args.jvp, stop_gradient=not args.no_stop_gradient, resume=args.resume,
+        progress=not args.quiet,
+    )  # fmt: skip
+    if result is None:  # under torchrun only rank 0 evaluates and writes
         return 0
-    world = ODEWorld.load(Path(args.out) / "checkpoint")
-    result = prediction_errors(world, test_eps, test_ts)
-    result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
-    if frames:
-        from odeplan.evaluate import pixel_scores
-
-        result.update(pixel_scores(world, frames[-held_out:], test_eps, test_ts))
-    result["held_out_episodes"] = float(len(test_eps))
     rows = [[k, v] for k, v in sorted(result.items())]
-    unit = "feature MSE" if frames else "normalised state MSE"
+    unit = "feature MSE" if args.obs == "pixels" else "normalised state MSE"
     print(table(rows, [f"held-out metric ({unit}; PSNR in dB)", "value"]))
     write_json(args.json or str(Path(args.out) / "eval.json"), {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
+def _bench_suite(args: argparse.Namespace) -> int:
+    from sims.suite import bench_suite
+
+    root = args.out or f"runs/{args.suite}"
+    result = bench_suite(
+        args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
+        demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet,
+    )  # fmt: skip
+    rows = [[task, r["planner"], r["bc"], r["expert"], r["replan_ms_p50"]] for task, r in result["tasks"].items()]
+    rows.append(["mean", result["mean"]["planner"], result["mean"]["bc"], result["mean"]["expert"], ""])
+    print(table(rows, ["task", f"planner ({args.mode})", "behaviour cloning", "expert", "replan ms p50"]))
+    write_json(args.json, result)
     return 0
 
 
@@ -248,7 +229,7 @@ def _bench_world(args: argparse.Namespace) -> int:
         data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")
         collect("push", episodes, data, image_size=0, progress=not args.quiet)
     result = bench_world_model(
-        data, args.size, out=args.out, progress=not args.quiet, lr=args.lr, backbone_dir=args.backbone
+        data, args.size, out=args.out, progress=not args.quiet, lr=args.lr or 1e-4, backbone_dir=args.backbone
     )
     pixels = result["odeworld"]["psnr_16"] is not None
     cols = ["state_mse_16", "state_mse_64", "dyn_recon_mse", "effective_rank", "latent_dim"]
@@ -430,8 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan")
-    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan"))
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite")
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite"))
     p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
     p.add_argument("--steps", type=_positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=_positive_int, default=3, help="tracker: repeats")
@@ -441,8 +422,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
     p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
     p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
-    p.add_argument("--lr", type=_positive_float, default=1e-4, help="world-model: peak learning rate")
-    p.add_argument("--out", default=None, help="world-model: run folder")
+    p.add_argument("--lr", type=_positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
+    p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
+    p.add_argument("--suite", choices=("metaworld",), default="metaworld", help="suite: the benchmark")
+    p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: the suite's six)")
+    p.add_argument("--episodes", type=_positive_int, default=50, help="suite: closed-loop episodes per policy")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="suite: head")
+    p.add_argument(
+        "--prepare",
+        choices=("ci", "default"),
+        default=None,
+        help="suite: make missing checkpoints (collect, train, train-idm) at this size",
+    )
+    p.add_argument("--demos", type=_positive_int, default=200, help="suite --prepare: demonstrations per task")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_bench)

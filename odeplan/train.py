@@ -250,3 +250,61 @@ def state_episodes(
     backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS)
     tokens = [backbone.encode(e.obs).numpy() for e in episodes]
     return backbone, tokens, [e.timestamps for e in episodes]
+
+
+def train_world_model(
+    data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
+    seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
+    stop_gradient: bool = True, resume: bool = False, progress: bool = True,
+) -> dict[str, float] | None:  # fmt: skip
+    """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
+    checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0)."""
+    from odeplan.bench_world import SIZES
+    from odeplan.evaluate import prediction_errors, reconstruction_error
+    from odeplan.world import ODEWorld
+
+    if size not in SIZES:
+        raise UsageError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    latent, depth, hidden, default_steps, batch, warmup = SIZES[size]
+    steps = steps or default_steps
+    frames: list[Any] = []
+    backbone: Any
+    if obs == "pixels":
+        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
+
+        if not backbone_dir:
+            raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
+        net, episodes, stamps = pixel_episodes(data, backbone_dir, progress=progress)
+        backbone = PixelBackboneRef(backbone_dir, net)
+        if net.has_decoder:  # PSNR and SSIM of decoded frames; DINOv2 is scored in feature space only
+            frames = episode_frames(data)[0]
+    elif obs == "state":
+        backbone, episodes, stamps = state_episodes(data)
+    else:
+        raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
+    held_out = max(1, len(episodes) // 10)
+    train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
+    train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
+    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed, lr=lr)
+    trainer = Trainer(
+        ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
+        LossConfig(jvp=jvp, stop_gradient=stop_gradient),
+        config,
+        backbone,
+        sampler_for(config, train_eps, train_ts),
+        Path(out),
+    )
+    if resume:
+        trainer.resume(Path(out) / "checkpoint")
+    trainer.run(progress=progress)
+    if trainer.rank != 0:
+        return None
+    world = ODEWorld.load(Path(out) / "checkpoint")
+    result = prediction_errors(world, test_eps, test_ts)
+    result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
+    if frames:
+        from odeplan.evaluate import pixel_scores
+
+        result.update(pixel_scores(world, frames[-held_out:], test_eps, test_ts))
+    result["held_out_episodes"] = float(len(test_eps))
+    return result

@@ -135,3 +135,21 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
     assert summary["episodes_detail"][0]["replans"] >= 2  # it replanned, every 0.125 s
     with pytest.raises(SystemExit):
         main(["run", "--task", "metaworld:nope-v3"])
+
+
+def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_path):
+    from sims.suite import bench_suite, suite_tasks
+
+    assert suite_tasks("metaworld", None)[0] == "metaworld:reach-v3" and len(suite_tasks("metaworld", None)) == 6
+    assert suite_tasks("metaworld", "push-v3, metaworld:door-open-v3") == [
+        "metaworld:push-v3",
+        "metaworld:door-open-v3",
+    ]
+    result = bench_suite("metaworld", "reach-v3", tmp_path, episodes=1, mode="velocity", prepare_size="ci", demos=3,
+                         progress=False, world_steps=10, head_steps=20)  # fmt: skip
+    row = result["tasks"]["metaworld:reach-v3"]
+    assert set(row) >= {"planner", "bc", "expert"} and row["expert"] == 1.0 and row["faults"] == 0
+    assert (tmp_path / "reach-v3" / "ck" / "idm-velocity" / "model.safetensors").exists()
+    assert result["mean"]["expert"] == 1.0
+    with pytest.raises(FileNotFoundError, match="pass --prepare"):
+        bench_suite("metaworld", "push-v3", tmp_path, episodes=1, progress=False)

@@ -1,0 +1,94 @@
+"""``odeplan bench suite``: planner, behaviour cloning and the expert over a benchmark's tasks.
+
+For every task of the suite (Meta-World's six by default) the checkpoint folder
+``<root>/<task>/ck`` (``world/``, ``idm-<mode>/``, ``bc/``) is run in closed loop on
+the same seeds for the ODEWorld planner, the behaviour-cloning head and the scripted
+expert. With ``prepare`` a missing folder is made first by the project's own commands,
+the same for every task (nothing task-specific): ``collect`` expert demonstrations,
+``train`` the world model, ``train-idm`` the planner's head and the baseline's.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+SUITES = {
+    "metaworld": ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "door-open-v3", "button-press-v3"),
+}
+PREFIXES = {"metaworld": "metaworld:"}
+
+
+def suite_tasks(suite: str, tasks: str | None) -> list[str]:
+    """The environment names of ``tasks`` (comma-separated; the suite's default set when None)."""
+    from odeplan.exceptions import UsageError
+
+    if suite not in SUITES:
+        raise UsageError(f"unknown suite {suite!r}; expected one of {sorted(SUITES)}")
+    names = [t.strip() for t in tasks.split(",") if t.strip()] if tasks else list(SUITES[suite])
+    prefix = PREFIXES[suite]
+    return [n if n.startswith(prefix) else prefix + n for n in names]
+
+
+def prepare(
+    task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
+    world_steps: int | None = None, head_steps: int | None = None,
+) -> Path:  # fmt: skip
+    """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
+    (state observations; stages already done are skipped, so an interrupted run resumes)."""
+    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.train import train_world_model
+    from odeplan.world import ODEWorld
+    from sims.collect import collect
+
+    data = folder / "demos.hdf5"
+    folder.mkdir(parents=True, exist_ok=True)
+    collect(task, demos, data, image_size=0, progress=progress)
+    world_dir = folder / "wm" / "checkpoint"
+    if not world_dir.exists():
+        train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress)
+    for head in dict.fromkeys((mode, "bc")):
+        out = folder / f"idm_{head}"
+        if not (out / "checkpoint").exists():
+            train = IDMTrainConfig(steps=head_steps) if head_steps else IDMTrainConfig()
+            train_idm(ODEWorld.load(world_dir), world_dir, data, out, IDMConfig(mode=head), train, progress)
+    ck = folder / "ck"
+    for src, dst in [(folder / "wm", "world"), (folder / f"idm_{mode}", f"idm-{mode}"), (folder / "idm_bc", "bc")]:
+        (ck / dst).mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "model.safetensors"):
+            shutil.copyfile(src / "checkpoint" / name, ck / dst / name)
+    return ck
+
+
+def bench_suite(
+    suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
+    prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
+    world_steps: int | None = None, head_steps: int | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means."""
+    from sims.closed_loop import run
+
+    root = Path(root)
+    result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
+    for task in suite_tasks(suite, tasks):
+        folder = root / task.split(":", 1)[1]
+        ck = folder / "ck"
+        if prepare_size is not None:
+            ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps)
+        if not (ck / "world").exists():
+            raise FileNotFoundError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
+        row: dict[str, Any] = {}
+        for policy in ("planner", "bc", "expert"):
+            r = run(task, policy, episodes, seed, None if policy == "expert" else ck, mode, progress=progress)
+            row[policy] = r["success_rate"]
+            if policy == "planner":
+                row.update(replan_ms_p50=r["replan_ms_p50"], missed_deadlines=r["missed_deadlines"],
+                           faults=r["faults"], realtime_factor=r["realtime_factor"])  # fmt: skip
+        result["tasks"][task] = row
+        if progress:
+            print(f"{task}: " + json.dumps({k: row[k] for k in ("planner", "bc", "expert")}))
+    rows = list(result["tasks"].values())
+    result["mean"] = {p: sum(r[p] for r in rows) / len(rows) for p in ("planner", "bc", "expert")} if rows else {}
+    return result
