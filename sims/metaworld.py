@@ -11,10 +11,14 @@ Meta-World:
   > 0, ``agentview_rgb`` from the 'corner' camera (rotated by 180°: Meta-World's corner
   camera is mounted upside down), rendered with shadows and reflections off;
 - targets (the action): the hand's position target [m] and the gripper command in
-  [−1, 1] (−1 open, 1 closed). A target is turned into Meta-World's own mocap action,
-  ``(target − hand) / action_scale`` clipped to [−1, 1] — way (a) of driving the arm;
-  the scripted expert's actions are recorded in the same form, so the inverse-dynamics
-  head learns hand targets relative to the hand (``ACTION_LAYOUT``);
+  [−1, 1] (−1 open, 1 closed). The position target is where the hand should be
+  ``TARGET_STEPS`` control steps (0.125 s) from now at the commanded speed; it is turned
+  into Meta-World's own mocap action ``(target − hand) / (action_scale · TARGET_STEPS)``
+  clipped to [−1, 1] — way (a) of driving the arm. The scripted expert's actions are
+  recorded in the same form, so the inverse-dynamics head learns hand targets relative to
+  the hand (``ACTION_LAYOUT``). Aiming 0.125 s ahead rather than one step keeps a
+  millimetre of error in a learnt target from becoming a large velocity command (with a
+  one-step target, 5 mm of error was half the hand's top speed);
 - seeds: episode ``seed`` draws the object and goal positions from Meta-World's own
   random reset space with that seed (reproducible);
 - the goal observation is the state (and frame) the scripted expert reaches from the
@@ -38,6 +42,7 @@ from sims.exceptions import InvalidActionError, SimError, UnknownTaskError
 PREFIX = "metaworld:"
 CAMERA = "corner"
 ACTION_LAYOUT = {"dim": 4, "relative_to": "ee_pos", "relative_dims": 3}
+TARGET_STEPS = 10  # the position target leads the hand by this many control steps
 GOAL_SETTLE_STEPS = 5  # steps the expert keeps acting after success before the goal is taken
 MAX_STEPS = 500  # Meta-World's own episode length (6.25 s at 80 Hz)
 
@@ -159,14 +164,14 @@ class MetaWorldEnv:
 
     def action(self, target: np.ndarray) -> np.ndarray:
         """Meta-World's mocap action (4,) in [−1, 1] that moves the hand toward ``target``."""
-        delta = (target[:3] - self._raw[:3]) / self.env.action_scale
+        delta = (target[:3] - self._raw[:3]) / (self.env.action_scale * TARGET_STEPS)
         return np.clip(np.concatenate([delta, target[3:4]]), -1.0, 1.0)
 
     def expert_target(self) -> np.ndarray:
         """The scripted expert's action at the current state, as a target (the recorded form)."""
         with self._quiet():
             a = np.clip(self.policy.get_action(self._raw), -1.0, 1.0)
-        return np.concatenate([self._raw[:3] + a[:3] * self.env.action_scale, a[3:4]])
+        return np.concatenate([self._raw[:3] + a[:3] * self.env.action_scale * TARGET_STEPS, a[3:4]])
 
     def observe(self) -> dict[str, np.ndarray]:
         raw, qpos = self._raw, self.env.data.qpos

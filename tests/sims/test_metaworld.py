@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
 from sims.exceptions import InvalidActionError, UnknownTaskError
-from sims.metaworld import ACTION_LAYOUT, MetaWorldEnv, check_task, run_episode, task_names
+from sims.metaworld import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, run_episode, task_names
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def test_seeds_reproduce_the_scene_and_differ_between_them(push):
 def test_expert_targets_round_trip_to_its_actions_and_solve_the_task(push):
     obs, _ = push.reset(5)
     target = push.expert_target()
-    delta = (target[:3] - obs["ee_pos"]) / push.env.action_scale
+    delta = (target[:3] - obs["ee_pos"]) / (push.env.action_scale * TARGET_STEPS)
     np.testing.assert_allclose(push.action(target), np.clip(np.r_[delta, target[3]], -1, 1))
     goal = push.goal
     assert goal is not None and goal.state["object_state"].shape == obs["object_state"].shape
