@@ -34,7 +34,7 @@ import numpy as np
 
 from controllers import Arm, ControllerError, QPTracker, TrackerConfig, TrackingTarget
 from sims.env import Goal
-from sims.exceptions import InvalidActionError
+from sims.exceptions import InvalidActionError, SimError
 
 TASK = "gym:Pusher-v5"
 JOINTS = ("r_shoulder_pan_joint", "r_shoulder_lift_joint", "r_upper_arm_roll_joint", "r_elbow_flex_joint",
@@ -69,12 +69,13 @@ class PusherEnv:
         import gymnasium as gym
 
         if image_size:
-            raise InvalidActionError("Pusher has no camera of its own here; collect it with --image-size 0")
+            raise SimError(f"Pusher is state-only here (no camera of its own); got image_size {image_size}, expected 0")
         with tempfile.TemporaryDirectory() as tmp:
             xml = Path(tmp) / "pusher_odeplan.xml"
             xml.write_text(pusher_xml())
-            self.env: Any = gym.make("Pusher-v5", xml_file=str(xml), frame_skip=1, max_episode_steps=None).unwrapped
-        self.model, self.data = self.env.model, self.env.data
+            env: Any = gym.make("Pusher-v5", xml_file=str(xml), frame_skip=1, max_episode_steps=None).unwrapped
+        self.env = env
+        self.model, self.data = env.model, env.data
         self.arm = Arm(self.model, JOINTS, ACTUATORS, VELOCITY_LIMITS, site=TIP_SITE)
         self.dt = float(self.model.opt.timestep)
         self.tracker = QPTracker(self.arm, TrackerConfig(dt=self.dt, kp=400.0, kd=40.0))
