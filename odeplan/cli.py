@@ -177,11 +177,12 @@ def _bench_suite(args: argparse.Namespace) -> int:
     root = args.out or f"runs/{args.suite}"
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
-        demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet,
+        demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
     )  # fmt: skip
-    rows = [[task, r["planner"], r["bc"], r["expert"], r["replan_ms_p50"]] for task, r in result["tasks"].items()]
-    rows.append(["mean", result["mean"]["planner"], result["mean"]["bc"], result["mean"]["expert"], ""])
-    print(table(rows, ["task", f"planner ({args.mode})", "behaviour cloning", "expert", "replan ms p50"]))
+    cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
+    rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
+    rows.append(["mean", *(result["mean"][c] for c in cols), ""])
+    print(table(rows, ["task", *(c.replace("planner", f"planner ({args.mode})") for c in cols), "replan ms p50"]))
     write_json(args.json, result)
     return 0
 
@@ -435,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="suite: make missing checkpoints (collect, train, train-idm) at this size",
     )
     p.add_argument("--demos", type=_positive_int, default=200, help="suite --prepare: demonstrations per task")
+    p.add_argument("--multitask", action="store_true", help="suite: also one model trained on all the tasks")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_bench)

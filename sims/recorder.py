@@ -21,7 +21,7 @@ import numpy as np
 from odeplan.data import FORMAT_VERSION, Episode, EpisodeReader, demo_index
 from odeplan.exceptions import EpisodeFileError
 
-__all__ = ["Episode", "EpisodeReader", "EpisodeWriter"]
+__all__ = ["Episode", "EpisodeReader", "EpisodeWriter", "merge_files"]
 
 
 def _write_demo(group: h5py.Group, ep: Episode) -> None:
@@ -126,3 +126,47 @@ class EpisodeWriter:
         shutil.rmtree(self.parts, ignore_errors=True)
         self._existing = n
         return n
+
+
+def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]]) -> int:
+    """Write the episodes of several demonstration files into one (atomic), for a model of
+    several tasks: every episode keeps its own goal and is tagged with the task it came from
+    (attribute ``task``). The files must share observation keys and the action layout."""
+    if not inputs:
+        raise EpisodeFileError("nothing to merge: no input files")
+    readers = [EpisodeReader(p) for p in inputs]
+    first = readers[0]
+    layout = first.env_args.get("action_layout")
+    with h5py.File(first.path, "r") as f:
+        keys = {k: f["data"][first.names[0]]["obs"][k].shape[1:] for k in f["data"][first.names[0]]["obs"]}
+    tasks = []
+    for r in readers:
+        if r.env_args.get("action_layout") != layout:
+            raise EpisodeFileError(f"{r.path} records another action layout than {first.path}")
+        with h5py.File(r.path, "r") as f:
+            obs = f["data"][r.names[0]]["obs"]
+            theirs = {k: obs[k].shape[1:] for k in obs}
+        if theirs != keys:
+            raise EpisodeFileError(f"{r.path} has observations {theirs}, {first.path} has {keys}")
+        tasks.append(str(r.env_args.get("env_name", r.path.stem)))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    n = total = 0
+    with h5py.File(tmp, "w") as dst:
+        data = dst.create_group("data")
+        for r, task in zip(readers, tasks, strict=True):
+            with h5py.File(r.path, "r") as src:
+                for name in r.names:
+                    src.copy(src["data"][name], data, name=f"demo_{n}")
+                    data[f"demo_{n}"].attrs["task"] = task
+                    total += int(data[f"demo_{n}"]["actions"].shape[0])
+                    n += 1
+        env_args = {**first.env_args, "env_name": "+".join(tasks), "tasks": tasks}
+        data.attrs["env_args"] = json.dumps(env_args)
+        data.attrs["problem_info"] = json.dumps({"tasks": tasks, "language_instruction": "; ".join(
+            str(r.problem_info.get("language_instruction", "")) for r in readers)})  # fmt: skip
+        data.attrs["total"] = total
+        data.attrs["odeplan_format"] = FORMAT_VERSION
+    os.replace(tmp, out)
+    return n

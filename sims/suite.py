@@ -38,14 +38,23 @@ def prepare(
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes)."""
-    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
-    from odeplan.train import train_world_model
-    from odeplan.world import ODEWorld
     from sims.collect import collect
 
     data = folder / "demos.hdf5"
     folder.mkdir(parents=True, exist_ok=True)
     collect(task, demos, data, image_size=0, progress=progress)
+    return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps)
+
+
+def train_checkpoint(
+    folder: Path, data: Path, size: str, lr: float, mode: str, progress: bool,
+    world_steps: int | None = None, head_steps: int | None = None,
+) -> Path:  # fmt: skip
+    """World model and heads on ``data`` into ``folder`` (skipping what exists); ``folder/ck``."""
+    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.train import train_world_model
+    from odeplan.world import ODEWorld
+
     world_dir = folder / "wm" / "checkpoint"
     if not world_dir.exists():
         train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress)
@@ -65,10 +74,15 @@ def prepare(
 def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
-    world_steps: int | None = None, head_steps: int | None = None,
+    world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
-    """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means."""
+    """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means.
+
+    ``multitask``: also one world model and heads trained on every task's demonstrations
+    together (``<root>/multitask``), each task told apart only by its goal observation,
+    run on the same seeds (``planner_multitask``, ``bc_multitask``)."""
     from sims.closed_loop import run
+    from sims.recorder import merge_files
 
     root = Path(root)
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
@@ -89,6 +103,22 @@ def bench_suite(
         result["tasks"][task] = row
         if progress:
             print(f"{task}: " + json.dumps({k: row[k] for k in ("planner", "bc", "expert")}))
+    names = list(result["tasks"])
+    if multitask and names:
+        folder = root / "multitask"
+        data = folder / "demos.hdf5"
+        if not data.exists():
+            sources = [root / t.split(":", 1)[1] / "demos.hdf5" for t in names]
+            missing = [str(s) for s in sources if not s.exists()]
+            if missing:
+                raise FileNotFoundError(f"multitask needs every task's demonstrations; missing {missing}")
+            merge_files(data, sources)
+        ck = train_checkpoint(folder, data, prepare_size or "default", lr, mode, progress, world_steps, head_steps)
+        for task in names:
+            for policy in ("planner", "bc"):
+                r = run(task, policy, episodes, seed, ck, mode, progress=progress)
+                result["tasks"][task][f"{policy}_multitask"] = r["success_rate"]
     rows = list(result["tasks"].values())
-    result["mean"] = {p: sum(r[p] for r in rows) / len(rows) for p in ("planner", "bc", "expert")} if rows else {}
+    policies = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if multitask else [])
+    result["mean"] = {p: sum(r[p] for r in rows) / len(rows) for p in policies} if rows else {}
     return result

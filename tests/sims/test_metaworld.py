@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
-from sims.exceptions import InvalidActionError, UnknownTaskError
+from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
 from sims.metaworld import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, run_episode, task_names
 
 
@@ -138,6 +138,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
 
 
 def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_path):
+    from odeplan.data import EpisodeReader
     from sims.suite import bench_suite, suite_tasks
 
     assert suite_tasks("metaworld", None)[0] == "metaworld:reach-v3" and len(suite_tasks("metaworld", None)) == 6
@@ -145,11 +146,26 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
         "metaworld:push-v3",
         "metaworld:door-open-v3",
     ]
-    result = bench_suite("metaworld", "reach-v3", tmp_path, episodes=1, mode="velocity", prepare_size="ci", demos=3,
-                         progress=False, world_steps=10, head_steps=20)  # fmt: skip
+    result = bench_suite("metaworld", "reach-v3,button-press-v3", tmp_path, episodes=1, mode="velocity",
+                         prepare_size="ci", demos=3, progress=False, world_steps=10, head_steps=20,
+                         multitask=True)  # fmt: skip
     row = result["tasks"]["metaworld:reach-v3"]
-    assert set(row) >= {"planner", "bc", "expert"} and row["expert"] == 1.0 and row["faults"] == 0
+    assert set(row) >= {"planner", "bc", "expert", "planner_multitask", "bc_multitask"}
+    assert row["expert"] == 1.0 and row["faults"] == 0
     assert (tmp_path / "reach-v3" / "ck" / "idm-velocity" / "model.safetensors").exists()
-    assert result["mean"]["expert"] == 1.0
+    assert result["mean"]["expert"] == 1.0 and "planner_multitask" in result["mean"]
+    merged = EpisodeReader(tmp_path / "multitask" / "demos.hdf5")
+    assert len(merged) == 6 and merged.env_args["tasks"] == ["metaworld:reach-v3", "metaworld:button-press-v3"]
     with pytest.raises(FileNotFoundError, match="pass --prepare"):
         bench_suite("metaworld", "push-v3", tmp_path, episodes=1, progress=False)
+
+
+def test_merging_files_of_other_layouts_is_refused(tmp_path):
+    from sims.collect import collect
+    from sims.recorder import merge_files
+
+    collect("reach", 1, tmp_path / "panda.hdf5", image_size=0, progress=False)
+    collect("metaworld:reach-v3", 1, tmp_path / "mw.hdf5", image_size=0, progress=False)
+    with pytest.raises(EpisodeFileError, match="another action layout"):
+        merge_files(tmp_path / "both.hdf5", [tmp_path / "panda.hdf5", tmp_path / "mw.hdf5"])
+    assert not (tmp_path / "both.hdf5").exists()
