@@ -78,7 +78,8 @@ def test_collect_train_train_idm_run_chain(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["collect", "--task", "stack", "--out", "x.hdf5"], "invalid choice: 'stack'"),
+        (["collect", "--task", "stack", "--out", "x.hdf5"], "unknown task 'stack'; expected one of reach, push"),
+        (["run", "--task", "metaworld:stack-v3"], "unknown Meta-World task 'metaworld:stack-v3'"),
         (["collect", "--episodes", "0", "--out", "x.hdf5"], "expected a positive integer, got 0"),
         (["collect", "--image-size", "7", "--out", "x.hdf5"], "image size must be 0"),
         (["bench", "planner"], "invalid choice: 'planner'"),
