@@ -182,7 +182,9 @@ def _bench_suite(args: argparse.Namespace) -> int:
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
     rows.append(["mean", *(result["mean"][c] for c in cols), ""])
-    print(table(rows, ["task", *(c.replace("planner", f"planner ({args.mode})") for c in cols), "replan ms p50"]))
+    names = {"planner": f"planner ({args.mode})", "bc": "behaviour cloning", "planner_multitask": "planner, multi-task",
+             "bc_multitask": "behaviour cloning, multi-task", "expert": "expert"}  # fmt: skip
+    print(table(rows, ["task", *(names[c] for c in cols), "planner replan ms p50"]))
     write_json(args.json, result)
     return 0
 
