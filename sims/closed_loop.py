@@ -199,6 +199,31 @@ def _fault(faults: list[str], message: str) -> None:
     faults.append(message if len(faults) < MAX_FAULT_MESSAGES else "")
 
 
+def decide(driver: Driver, observe: Any, t: float, faults: list[str]) -> None:
+    """Give the driver the newest observation (``observe()``) if it is due; a failure is a
+    counted fault and the driver is deferred to its next period."""
+    if driver.due(t):
+        try:
+            driver.step(observe(), t)
+        except Exception as err:
+            _fault(faults, f"driver at {t:.3f} s: {type(err).__name__}: {err}")
+            driver.defer(t)
+
+
+def checked_target(driver: Driver, t: float, lo: np.ndarray, hi: np.ndarray, last: np.ndarray,
+                   faults: list[str]) -> np.ndarray:  # fmt: skip
+    """The driver's target at ``t`` clipped to [lo, hi]; ``last`` (and a counted fault) when it
+    fails or gives values of the wrong shape or non-finite ones."""
+    try:
+        target = np.asarray(driver.target(t), dtype=np.float64)
+        if target.shape != lo.shape or not np.all(np.isfinite(target)):
+            raise ValueError(f"targets must be {lo.size} finite values, got {target}")
+        return np.clip(target, lo, hi)
+    except Exception as err:
+        _fault(faults, f"target at {t:.3f} s: {type(err).__name__}: {err}")
+        return last
+
+
 def _is_state(world: Any) -> bool:
     from odeplan.backbones.state import StateBackbone
 
@@ -234,19 +259,8 @@ def run_episode(
     step = 0
     while True:
         t = env.time
-        if driver.due(t):
-            try:
-                driver.step(env.observe(), t)
-            except Exception as err:
-                _fault(faults, f"driver at {t:.3f} s: {type(err).__name__}: {err}")
-                driver.defer(t)
-        try:
-            target = np.asarray(driver.target(t), dtype=np.float64)
-            if target.shape != (8,) or not np.all(np.isfinite(target)):
-                raise ValueError(f"targets must be 8 finite values, got {target}")
-            last = np.clip(target, lo, hi)
-        except Exception as err:
-            _fault(faults, f"target at {t:.3f} s: {type(err).__name__}: {err}")
+        decide(driver, env.observe, t, faults)
+        last = checked_target(driver, t, lo, hi, last, faults)
         env.begin_control_step()
         state = arm.read_state(env.data)
         try:
@@ -268,9 +282,17 @@ def run_episode(
                 break
             if truncated:
                 break
+    return episode_result(seed, success_time, env.time, start, errors, statuses, violations, faults, driver, frames)
+
+
+def episode_result(
+    seed: int, success_time: float | None, duration: float, start: float, errors: list[float],
+    statuses: Counter[str], violations: int, faults: list[str], driver: Driver, frames: list[np.ndarray],
+) -> EpisodeResult:  # fmt: skip
+    """The record of a finished episode (``start``: its ``perf_counter`` at the beginning)."""
     report = driver.report()
     return EpisodeResult(
-        seed, bool(success), success_time, env.time, _time.perf_counter() - start,
+        seed, success_time is not None, success_time, duration, _time.perf_counter() - start,
         float(np.mean(errors)) if errors else 0.0, statuses, violations, len(faults), [f for f in faults if f],
         list(report.get("replan_ms", [])), int(report.get("missed_deadlines", 0)), frames,
     )  # fmt: skip

@@ -33,6 +33,53 @@ class Rollout:
     solve_us: list[float]
 
 
+class EpisodeBuffer:
+    """The rows of one episode as it is played: ``step`` before each action is applied,
+    ``outcome`` after it, ``finish`` with the terminal observation (recorded too, holding
+    the last action, so the file shows the state the episode ended in)."""
+
+    def __init__(self, obs: dict[str, np.ndarray]) -> None:
+        self.rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.dones: list[bool] = []
+        self.times: list[float] = []
+        self.states: list[np.ndarray] = []
+
+    def step(self, obs: dict[str, np.ndarray], time: float, state: np.ndarray, action: np.ndarray) -> None:
+        for k, v in obs.items():
+            self.rows[k].append(v)
+        self.times.append(time)
+        self.states.append(state)
+        self.actions.append(action)
+
+    def outcome(self, reward: float, done: bool) -> None:
+        self.rewards.append(reward)
+        self.dones.append(done)
+
+    def finish(
+        self, obs: dict[str, np.ndarray], time: float, state: np.ndarray, goal: Any, seed: int, success: bool
+    ) -> Episode:
+        """The Episode; ``goal`` is a ``sims.env.Goal`` (its state and image become the goal
+        observation) or None."""
+        self.step(obs, time, state, self.actions[-1])
+        self.outcome(self.rewards[-1], True)
+        goal_obs = dict(goal.state) if goal is not None else {}
+        if goal is not None and goal.image is not None:
+            goal_obs["agentview_rgb"] = goal.image
+        return Episode(
+            obs={k: np.stack(v) for k, v in self.rows.items()},
+            actions=np.stack(self.actions),
+            rewards=np.asarray(self.rewards, dtype=np.float64),
+            dones=np.asarray(self.dones, dtype=np.uint8),
+            timestamps=np.asarray(self.times, dtype=np.float64),
+            states=np.stack(self.states),
+            goal=goal_obs,
+            seed=seed,
+            success=bool(success),
+        )
+
+
 def rollout(env: TargetTracking, seed: int, policy: Policy | None = None, keep_frames: bool = False) -> Rollout:
     """One episode from ``seed``: the scripted expert drives unless ``policy`` is given.
 
@@ -48,8 +95,7 @@ def rollout(env: TargetTracking, seed: int, policy: Policy | None = None, keep_f
     else:
         act = policy
     goal = base.goal
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    actions, rewards, dones, times, states = [], [], [], [], []
+    buffer = EpisodeBuffer(obs)
     statuses: Counter[str] = Counter()
     violations = faults = 0
     errors: list[float] = []
@@ -58,16 +104,11 @@ def rollout(env: TargetTracking, seed: int, policy: Policy | None = None, keep_f
     info: dict[str, Any] = {"success": False}
     while True:
         action = np.asarray(act(obs), dtype=np.float64)
-        for k, v in obs.items():
-            rows[k].append(v)
         if keep_frames:
             _keep_frame(frames, base, obs)
-        times.append(base.time)
-        states.append(np.concatenate([base.data.qpos, base.data.qvel]))
-        actions.append(action)
+        buffer.step(obs, base.time, np.concatenate([base.data.qpos, base.data.qvel]), action)
         obs, reward, terminated, truncated, info = env.step(action)
-        rewards.append(reward)
-        dones.append(terminated)
+        buffer.outcome(float(reward), bool(terminated))
         statuses.update(info["qp_status"])
         violations += info["limit_violations"]
         faults += info["fault"] is not None
@@ -75,29 +116,10 @@ def rollout(env: TargetTracking, seed: int, policy: Policy | None = None, keep_f
         solve_us.extend(env.stats.solve_us)
         if terminated or truncated:
             break
-    for k, v in obs.items():
-        rows[k].append(v)
-    times.append(base.time)
-    states.append(np.concatenate([base.data.qpos, base.data.qvel]))
-    actions.append(actions[-1])
-    rewards.append(rewards[-1])
-    dones.append(True)
     if keep_frames:
         _keep_frame(frames, base, obs)
-    goal_obs = dict(goal.state) if goal is not None else {}
-    if goal is not None and goal.image is not None:
-        goal_obs["agentview_rgb"] = goal.image
-    episode = Episode(
-        obs={k: np.stack(v) for k, v in rows.items()},
-        actions=np.stack(actions),
-        rewards=np.asarray(rewards, dtype=np.float64),
-        dones=np.asarray(dones, dtype=np.uint8),
-        timestamps=np.asarray(times, dtype=np.float64),
-        states=np.stack(states),
-        goal=goal_obs,
-        seed=seed,
-        success=bool(info["success"]),
-    )
+    state = np.concatenate([base.data.qpos, base.data.qvel])
+    episode = buffer.finish(obs, base.time, state, goal, seed, bool(info["success"]))
     return Rollout(
         episode, frames, statuses, violations, faults, float(np.nanmean(errors)) if errors else 0.0, solve_us
     )
@@ -146,22 +168,34 @@ def collect(
         env_args(env.base.task.name, image_size, env.frame_rate),
         {"language_instruction": env.base.task.instruction, "task": env.base.task.name},
     )
+    try:
+        return record_demos(lambda k: rollout(env, k).episode, writer, episodes, seed, keep_failures, max_attempts,
+                            progress, f"collect {task}")  # fmt: skip
+    finally:
+        env.close()
+
+
+def record_demos(
+    play: Callable[[int], Episode], writer: EpisodeWriter, episodes: int, seed: int, keep_failures: bool,
+    max_attempts: int | None, progress: bool, desc: str,
+) -> dict[str, Any]:  # fmt: skip
+    """Play episodes from seed ``seed`` on (after those ``writer`` already holds) until it holds
+    ``episodes``; failed ones are skipped unless ``keep_failures``. The writer is closed."""
     attempts = successes = 0
     next_seed = max([seed - 1, *writer.seeds]) + 1
     limit = max_attempts if max_attempts is not None else 3 * episodes + 10
-    bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"collect {task}", disable=not progress)
+    bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=desc, disable=not progress)
     try:
         while writer.count < episodes and attempts < limit:
-            result = rollout(env, next_seed)
+            episode = play(next_seed)
             attempts += 1
             next_seed += 1
-            successes += result.episode.success
-            if result.episode.success or keep_failures:
-                writer.add(result.episode)
+            successes += episode.success
+            if episode.success or keep_failures:
+                writer.add(episode)
                 bar.update(1)
             bar.set_postfix(success=f"{successes}/{attempts}")
     finally:
         bar.close()
         total = writer.close()
-        env.close()
-    return {"episodes": total, "attempts": attempts, "successes": successes, "path": str(out)}
+    return {"episodes": total, "attempts": attempts, "successes": successes, "path": str(writer.path)}

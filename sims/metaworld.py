@@ -216,47 +216,20 @@ def rollout(env: MetaWorldEnv, seed: int, policy: Any = None) -> Any:
     """One episode from ``seed`` at Meta-World's control rate (80 Hz), the scripted expert
     driving unless ``policy`` (observation dict → target (4,)) is given; ends at Meta-World's
     success or its episode length, the final observation recorded too."""
-    from sims.recorder import Episode
+    from sims.collect import EpisodeBuffer
 
     obs, _ = env.reset(seed)
-    goal = env.goal
-    assert goal is not None
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    actions, rewards, dones, times, states = [], [], [], [], []
+    buffer = EpisodeBuffer(obs)
     success = False
     while True:
         target = env.expert_target() if policy is None else np.asarray(policy(obs), dtype=np.float64)
-        for k, v in obs.items():
-            rows[k].append(v)
-        times.append(env.time)
-        states.append(np.concatenate([env.data.qpos, env.data.qvel]))
-        actions.append(target)
+        buffer.step(obs, env.time, np.concatenate([env.data.qpos, env.data.qvel]), target)
         obs, reward, success, truncated, _ = env.step(target)
-        rewards.append(reward)
-        dones.append(success)
+        buffer.outcome(reward, success)
         if success or truncated:
             break
-    for k, v in obs.items():
-        rows[k].append(v)
-    times.append(env.time)
-    states.append(np.concatenate([env.data.qpos, env.data.qvel]))
-    actions.append(actions[-1])
-    rewards.append(rewards[-1])
-    dones.append(True)
-    goal_obs = dict(goal.state)
-    if goal.image is not None:
-        goal_obs["agentview_rgb"] = goal.image
-    return Episode(
-        obs={k: np.stack(v) for k, v in rows.items()},
-        actions=np.stack(actions),
-        rewards=np.asarray(rewards, dtype=np.float64),
-        dones=np.asarray(dones, dtype=np.uint8),
-        timestamps=np.asarray(times, dtype=np.float64),
-        states=np.stack(states),
-        goal=goal_obs,
-        seed=seed,
-        success=bool(success),
-    )
+    state = np.concatenate([env.data.qpos, env.data.qvel])
+    return buffer.finish(obs, env.time, state, env.goal, seed, success)
 
 
 def collect(
@@ -265,31 +238,16 @@ def collect(
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of a Meta-World task into ``out``
     (resumes a partial file, as ``sims.collect.collect`` does for the project's own tasks)."""
-    from tqdm import tqdm
-
+    from sims.collect import record_demos
     from sims.recorder import EpisodeWriter
 
     env = MetaWorldEnv(task, image_size=image_size)
     writer = EpisodeWriter(out, env_args(env), {"language_instruction": env.instruction, "task": env.task})
-    attempts = successes = 0
-    next_seed = max([seed - 1, *writer.seeds]) + 1
-    limit = max_attempts if max_attempts is not None else 3 * episodes + 10
-    bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"collect {task}", disable=not progress)
     try:
-        while writer.count < episodes and attempts < limit:
-            episode = rollout(env, next_seed)
-            attempts += 1
-            next_seed += 1
-            successes += episode.success
-            if episode.success or keep_failures:
-                writer.add(episode)
-                bar.update(1)
-            bar.set_postfix(success=f"{successes}/{attempts}")
+        return record_demos(lambda k: rollout(env, k), writer, episodes, seed, keep_failures, max_attempts, progress,
+                            f"collect {task}")  # fmt: skip
     finally:
-        bar.close()
-        total = writer.close()
         env.close()
-    return {"episodes": total, "attempts": attempts, "successes": successes, "path": str(out)}
 
 
 class ExpertDriver:
@@ -325,7 +283,7 @@ def run_episode(env: MetaWorldEnv, driver: Any, seed: int, keep_frames: bool = F
     import time as _time
     from collections import Counter
 
-    from sims.closed_loop import EpisodeResult, _fault
+    from sims.closed_loop import _fault, checked_target, decide, episode_result
 
     obs, _ = env.reset(seed)
     assert env.goal is not None
@@ -343,19 +301,8 @@ def run_episode(env: MetaWorldEnv, driver: Any, seed: int, keep_frames: bool = F
     start = _time.perf_counter()
     while True:
         t = env.time
-        if driver.due(t):
-            try:
-                driver.step(obs, t)
-            except Exception as err:
-                _fault(faults, f"driver at {t:.3f} s: {type(err).__name__}: {err}")
-                driver.defer(t)
-        try:
-            target = np.asarray(driver.target(t), dtype=np.float64)
-            if target.shape != (4,) or not np.all(np.isfinite(target)):
-                raise ValueError(f"targets must be 4 finite values, got {target}")
-            last = np.clip(target, lo, hi)
-        except Exception as err:
-            _fault(faults, f"target at {t:.3f} s: {type(err).__name__}: {err}")
+        decide(driver, lambda o=obs: o, t, faults)  # the observation this step already made
+        last = checked_target(driver, t, lo, hi, last, faults)
         errors.append(float(np.linalg.norm(last[:3] - obs["ee_pos"])))
         obs, _, success, truncated, _ = env.step(last)
         if keep_frames and "agentview_rgb" in obs:
@@ -365,12 +312,7 @@ def run_episode(env: MetaWorldEnv, driver: Any, seed: int, keep_frames: bool = F
             break
         if truncated:
             break
-    report = driver.report()
-    return EpisodeResult(
-        seed, bool(success), success_time, env.time, _time.perf_counter() - start,
-        float(np.mean(errors)) if errors else 0.0, Counter(), 0, len(faults), [f for f in faults if f],
-        list(report.get("replan_ms", [])), int(report.get("missed_deadlines", 0)), frames,
-    )  # fmt: skip
+    return episode_result(seed, success_time, env.time, start, errors, Counter(), 0, faults, driver, frames)
 
 
 def run(
