@@ -160,7 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train_world_model(
         args.data, args.out, size=args.size, steps=args.steps, lr=args.lr, seed=args.seed, obs=args.obs,
         backbone_dir=args.backbone, jvp=args.jvp, stop_gradient=not args.no_stop_gradient, resume=args.resume,
-        progress=not args.quiet,
+        progress=not args.quiet, normalise_velocity=args.normalise_velocity,
     )  # fmt: skip
     if result is None:  # under torchrun only rank 0 evaluates and writes
         return 0
@@ -457,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")
+    p.add_argument("--normalise-velocity", action="store_true", help="velocity loss divided by the target's scale")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     p.add_argument("--json", default=None)

@@ -255,7 +255,7 @@ def state_episodes(
 def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
-    stop_gradient: bool = True, resume: bool = False, progress: bool = True,
+    stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0)."""
@@ -288,7 +288,7 @@ def train_world_model(
     config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed, lr=lr)
     trainer = Trainer(
         ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
-        LossConfig(jvp=jvp, stop_gradient=stop_gradient),
+        LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity),
         config,
         backbone,
         sampler_for(config, train_eps, train_ts),

@@ -30,7 +30,10 @@ class LossConfig:
     units of the normalised features, along ṡ. objective: 'first_order' (PT-Flow),
     'consistency' (the paper's ablation: integrate v over ``ahead`` frames and match the
     encoding of the state there) or 'discrete' (the JEPA-style next-step predictor
-    z_{t+1} = z_t + v(z_t, 0; z_0, c), matched to the encoding of the next frame)."""
+    z_{t+1} = z_t + v(z_t, 0; z_0, c), matched to the encoding of the next frame).
+    normalise_velocity: divide the first-order velocity loss by the batch's mean square
+    target sg(E‖ż‖²), so it measures the unexplained share of the target however large
+    f_dyn's Jacobian grows (the scale pitfall); off by default, as in the paper."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
@@ -39,6 +42,7 @@ class LossConfig:
     fd_step: float = 1e-3
     objective: str = "first_order"
     ahead: int = 4  # frames, for the consistency and discrete objectives (discrete uses 1)
+    normalise_velocity: bool = False
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -76,6 +80,8 @@ def ptflow_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch
     c = model.encode_goal(batch.goal, batch.s_0)
     rec = F.mse_loss(model.decode(z_t, batch.s_0), batch.s_t)
     vel = F.mse_loss(model.velocity(z_t, batch.tau, z_0, c), target)
+    if config.normalise_velocity:
+        vel = vel / z_dot.detach().pow(2).mean().clamp_min(1e-8)
     loss = config.rec_weight * rec + config.velocity_weight * vel
     with torch.no_grad():
         ratio = float(z_dot.pow(2).mean() / z_t.var().clamp_min(1e-12))

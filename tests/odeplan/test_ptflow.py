@@ -90,6 +90,22 @@ def test_stop_gradient_blocks_the_gradient_of_the_target(jvp):
     assert grads[False] > 0.0
 
 
+def test_normalised_velocity_loss_is_the_unexplained_share_of_the_target():
+    """A field that predicts nothing leaves all of the target unexplained: the normalised
+    velocity loss is then 1 however fast the features move, the plain one grows with ṡ²."""
+    model = small_model()
+    torch.nn.init.zeros_(model.velocity.fc3.weight)
+    torch.nn.init.zeros_(model.velocity.fc3.bias)
+    batch = batch_for(model)
+    plain, scaled = [], []
+    for speed in (1.0, 10.0):
+        fast = Sample(batch.s_0, batch.s_t, speed * batch.s_dot, batch.goal, batch.tau)
+        plain.append(ptflow_loss(model, fast, LossConfig(rec_weight=0.0))[1]["velocity"])
+        scaled.append(ptflow_loss(model, fast, LossConfig(rec_weight=0.0, normalise_velocity=True))[1]["velocity"])
+    assert scaled == pytest.approx([1.0, 1.0], rel=1e-5)
+    assert plain[1] == pytest.approx(100 * plain[0], rel=1e-4)
+
+
 def test_latent_is_normalised_and_shapes_hold():
     model = small_model(latent_tokens=2)
     batch = batch_for(model, 5)
