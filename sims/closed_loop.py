@@ -324,10 +324,11 @@ def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
 
 
 def make_driver(
-    policy: str, env: PandaEnv, checkpoint: str | Path | None = None, mode: str = "sequential", **planner_kw: Any
+    policy: str, env: Any, checkpoint: str | Path | None = None, mode: str = "sequential", **planner_kw: Any
 ) -> tuple[Driver, Any]:
     """(driver, its world model or None) for ``policy`` (one of POLICIES). ``checkpoint`` is a
-    folder with ``world/`` and one head folder per mode (``idm-<mode>/``, ``bc/``)."""
+    folder with ``world/`` and one head folder per mode (``idm-<mode>/``, ``bc/``); ``env``
+    (a ``PandaEnv``) is needed by the expert only, the planners read their checkpoint."""
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy == "expert":

@@ -321,11 +321,9 @@ def run(
 ) -> dict[str, Any]:  # fmt: skip
     """``odeplan run`` for a Meta-World task: the same drivers and summary as the Panda tasks.
     tracking_error_rad is, here, the mean distance [m] from the hand to its target."""
-    from pathlib import Path
-
     from tqdm import tqdm
 
-    from sims.closed_loop import POLICIES, PlannerDriver, checkpoint_obs, summarise, write_video
+    from sims.closed_loop import POLICIES, checkpoint_obs, make_driver, summarise, write_video
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
@@ -334,18 +332,9 @@ def run(
     obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)
     env = MetaWorldEnv(task, image_size=64 if (obs_kind == "pixels" or video) else 0)
     try:
-        driver: Any
-        if policy == "expert":
-            driver = ExpertDriver(env)
-        else:
-            from odeplan.planner import Planner, PlannerConfig
-
-            root = Path(checkpoint)
-            head = root / ("bc" if policy == "bc" else f"idm-{mode}")
-            if not head.exists():
-                raise FileNotFoundError(f"no head for policy {policy!r} at {head} (make one with odeplan train-idm)")
-            config = PlannerConfig(open_loop=policy == "open-loop", **planner_kw)
-            driver = PlannerDriver(Planner.load(root / "world", head, config), policy)
+        driver: Any = (
+            ExpertDriver(env) if policy == "expert" else make_driver(policy, env, checkpoint, mode, **planner_kw)[0]
+        )
         results = []
         bar = tqdm(range(episodes), desc=f"{policy} {task}", disable=not progress)
         for k in bar:
