@@ -29,7 +29,13 @@ def suite_tasks(suite: str, tasks: str | None) -> list[str]:
         raise UsageError(f"unknown suite {suite!r}; expected one of {sorted(SUITES)}")
     names = [t.strip() for t in tasks.split(",") if t.strip()] if tasks else list(SUITES[suite])
     prefix = PREFIXES[suite]
-    return [n if n.startswith(prefix) else prefix + n for n in names]
+    names = [n if n.startswith(prefix) else prefix + n for n in names]
+    if suite == "metaworld":
+        from sims.metaworld import check_task
+
+        for name in names:
+            check_task(name)  # an unknown name fails here, before anything is trained
+    return names
 
 
 def prepare(

@@ -146,6 +146,8 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
         "metaworld:push-v3",
         "metaworld:door-open-v3",
     ]
+    with pytest.raises(UnknownTaskError, match="unknown Meta-World task 'metaworld:nope-v3'"):
+        suite_tasks("metaworld", "reach-v3,nope-v3")
     result = bench_suite("metaworld", "reach-v3,button-press-v3", tmp_path, episodes=1, mode="velocity",
                          prepare_size="ci", demos=3, progress=False, world_steps=10, head_steps=20,
                          multitask=True)  # fmt: skip
