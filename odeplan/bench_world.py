@@ -130,12 +130,9 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     if backbone_dir is None:
         backbone, episodes, stamps = state_episodes(data)
     else:
-        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
+        from odeplan.backbones.images import image_training_set
 
-        net, episodes, stamps = pixel_episodes(data, backbone_dir, progress=progress)
-        backbone = PixelBackboneRef(backbone_dir, net)
-        if net.has_decoder:
-            frames = episode_frames(data)[0]
+        backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress)
     held = max(1, len(episodes) // 10)
     train_eps, test_eps, train_ts, test_ts = episodes[:-held], episodes[-held:], stamps[:-held], stamps[-held:]
     test_frames = frames[-held:] if frames is not None else None

@@ -267,17 +267,14 @@ def train_world_model(
         raise UsageError(f"size must be one of {sorted(SIZES)}, got {size!r}")
     latent, depth, hidden, default_steps, batch, warmup = SIZES[size]
     steps = steps or default_steps
-    frames: list[Any] = []
+    frames: list[np.ndarray] | None = None
     backbone: Any
     if obs == "pixels":
-        from odeplan.backbones.images import PixelBackboneRef, episode_frames, pixel_episodes
+        from odeplan.backbones.images import image_training_set
 
         if not backbone_dir:
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
-        net, episodes, stamps = pixel_episodes(data, backbone_dir, progress=progress)
-        backbone = PixelBackboneRef(backbone_dir, net)
-        if net.has_decoder:  # PSNR and SSIM of decoded frames; DINOv2 is scored in feature space only
-            frames = episode_frames(data)[0]
+        backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress)
     elif obs == "state":
         backbone, episodes, stamps = state_episodes(data)
     else:
@@ -302,7 +299,7 @@ def train_world_model(
     world = ODEWorld.load(Path(out) / "checkpoint")
     result = prediction_errors(world, test_eps, test_ts)
     result["dyn_recon_mse"] = reconstruction_error(world, test_eps)
-    if frames:
+    if frames is not None:
         from odeplan.evaluate import pixel_scores
 
         result.update(pixel_scores(world, frames[-held_out:], test_eps, test_ts))

@@ -118,6 +118,3 @@ class Dinov2Backbone:
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         raise UsageError("the DINOv2 backbone has no pixel decoder; its predictions are scored in feature space")
-
-    def state_dict(self) -> dict[str, object]:
-        return {"directory": str(self.directory.resolve()), "hash": self.hash, "patch_grid": self.grid}

@@ -93,6 +93,17 @@ def pixel_episodes(
     return net, tokens, stamps
 
 
+def image_training_set(
+    data: str | Path, backbone_dir: str | Path, progress: bool = False
+) -> tuple[PixelBackboneRef, list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
+    """What training on image features needs: the checkpoint's record of the backbone, the
+    cached tokens and timestamps per episode, and the frames themselves when the backbone
+    can decode (for PSNR and SSIM; None for DINOv2, scored in feature space only)."""
+    net, tokens, stamps = pixel_episodes(data, backbone_dir, progress=progress)
+    frames = episode_frames(data)[0] if net.has_decoder else None
+    return PixelBackboneRef(backbone_dir, net), tokens, stamps, frames
+
+
 class PixelBackboneRef:
     """What a PT-Flow checkpoint records of its frozen image backbone: its kind, where it is
     and which weights (a hash), so that loading finds the same one."""
