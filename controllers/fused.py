@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from controllers.arm import Arm, ArmState, is_finite
 from controllers.limits import PositionLimit
-from controllers.solvers import OSQP_OK, Solution
+from controllers.solvers import OSQP_MAX_ITER, OSQP_OK, Solution
 
 
 class FusedOsqpTracking:
@@ -125,21 +125,28 @@ class FusedOsqpTracking:
             if t1.max() <= 0.0:
                 return Solution(x, True, "solved (unconstrained)", 0, time.perf_counter() - start)
         q, ax = self._matrices(state, reference)
-        s = self._solver
-        try:
-            s.update_data_vec(q=q, l=lo, u=up)
-            s.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
-            s.solve()
-        except Exception as err:  # OSQP rejected the data (NaN, l > u): a result, not a crash
-            self._setup()
-            return Solution(np.full(self.n, np.nan), False, f"error: {err}", 0, time.perf_counter() - start)
-        info = s.info
-        x = np.array(s.solution.x)
-        ok = info.status_val in OSQP_OK and is_finite(x)
-        if not ok:
-            x = np.full(self.n, np.nan)
-            self._setup()
-        return Solution(x, bool(ok), str(info.status), int(info.iter), time.perf_counter() - start)
+        iterations = 0
+        for attempt in range(2):
+            s = self._solver
+            try:
+                s.update_data_vec(q=q, l=lo, u=up)
+                s.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+                s.solve()
+            except Exception as err:  # OSQP rejected the data (NaN, l > u): a result, not a crash
+                self._setup()
+                return Solution(np.full(self.n, np.nan), False, f"error: {err}", 0, time.perf_counter() - start)
+            info = s.info
+            iterations += int(info.iter)
+            x = np.array(s.solution.x)
+            ok = info.status_val in OSQP_OK and is_finite(x)
+            if not ok:
+                x = np.full(self.n, np.nan)
+                self._setup()  # never warm-start from a failed iterate
+            # A warm start from far away can exhaust the iterations where a cold one converges
+            # (seen at a joint limit with a target far outside the range): one more try, cold.
+            if ok or attempt or info.status_val != OSQP_MAX_ITER:
+                break
+        return Solution(x, bool(ok), str(info.status), iterations, time.perf_counter() - start)
 
     def reset(self) -> None:
         """A fresh set-up: no warm start and OSQP's step size back to its default, so an

@@ -49,6 +49,7 @@ class Solver(ABC):
 
 
 OSQP_OK = (1, 2)  # OSQP_SOLVED, OSQP_SOLVED_INACCURATE
+OSQP_MAX_ITER = 7  # OSQP_MAX_ITER_REACHED
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ class OsqpSolver(Solver):
         self._solver: Any = None
         self._shape: tuple[int, int] | None = None
         self._x: np.ndarray | None = None
+        self._status_val = 0
 
     def _setup(self, problem: _RowForm, p_mask: np.ndarray, a_mask: np.ndarray) -> None:
         import osqp
@@ -113,7 +115,10 @@ class OsqpSolver(Solver):
         if not problem.feasible_bounds():
             return Solution(np.full(problem.n, np.nan), False, "infeasible: empty bound interval", 0, 0.0)
         try:
-            return self._solve(problem, start)
+            solution = self._solve(problem, start)
+            if not solution.success and self._status_val == OSQP_MAX_ITER:  # once more, cold (as in fused.py)
+                solution = self._solve(problem, start)
+            return solution
         except Exception as err:  # OSQP's data validation or set-up failed: a result, not a crash
             self.reset()
             return Solution(np.full(problem.n, np.nan), False, f"error: {err}", 0, time.perf_counter() - start)
@@ -140,6 +145,7 @@ class OsqpSolver(Solver):
             )
         self._solver.solve()
         info = self._solver.info
+        self._status_val = int(info.status_val)
         status = str(info.status)
         x = np.array(self._solver.solution.x, dtype=float)
         ok = info.status_val in OSQP_OK and bool(np.isfinite(x.sum()))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from controllers import (
@@ -83,6 +83,9 @@ def test_commands_never_leave_the_actuator_limits(panda, frac, vel, target):
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(joint_fraction, wild_target)
+# found by hypothesis: the warm-started QP ran out of iterations and the fallback let a joint
+# overspeed by 1.4 %; a cold retry converges
+@example(frac=[0.125, 0.02, 0.02, 0.02, 0.02, 0.02, 0.03125], target=[0.0, 0.0, 0.0, 0.0, 0.0, 2.0, -2.03125])
 def test_no_joint_passes_its_limit_in_simulation(panda_model, frac, target):
     """MuJoCo's own joint-limit constraints (and contacts, since random postures can put the
     arm through the table) are switched off: only the tracker's braking margin keeps the
