@@ -22,16 +22,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-import mujoco
 import numpy as np
 from tqdm import tqdm
 
 from controllers import ControllerError, QPTracker, TrackingTarget
 from sims import scene
-from sims.env import Goal, PandaEnv, Renderer
+from sims.env import Goal, PandaEnv
 from sims.experts import make_expert
 from sims.robot import panda_tracker
 from sims.tracking import VIOLATION_TOL
+from sims.video import PlanView, write_video
 
 POLICIES = ("planner", "bc", "expert", "open-loop")
 
@@ -154,43 +154,6 @@ class EpisodeResult:
         }
 
 
-class PlanView:
-    """Renders the arm where the plan in force puts it at its last subgoal, beside the camera."""
-
-    def __init__(self, env: PandaEnv, size: int = 128) -> None:
-        self.env, self.size = env, size
-        self.data = mujoco.MjData(env.model)
-        self.camera = Renderer(env.model, size, scene.OVERVIEW)
-        self.plan_view = Renderer(env.model, size, scene.OVERVIEW)
-
-    def frame(self, driver: Any, world: Any) -> np.ndarray:
-        env, d = self.env, self.data
-        live = self.camera(env.data)
-        d.qpos[:] = env.data.qpos
-        d.mocap_pos[:] = env.data.mocap_pos
-        plan = driver.preview() if hasattr(driver, "preview") else None
-        image = None
-        if plan is not None and plan.decoded is not None and world is not None and not _is_state(world):
-            import torch
-
-            with torch.inference_mode():
-                image = world.backbone.decode(plan.decoded[:1, -1]).numpy()[0]
-                image = np.kron(image, np.ones((self.size // image.shape[0], self.size // image.shape[1], 1)))
-                image = image.astype(np.uint8)
-        if image is None:
-            if plan is not None:
-                target = plan.targets[0, -1]
-                d.qpos[env.arm.qpos_idx] = target[:7]
-                d.qpos[env.arm.gripper_qpos_idx] = target[7] / 2
-            mujoco.mj_forward(env.model, d)
-            image = self.plan_view(d)
-        return np.concatenate([live, image], axis=1)
-
-    def close(self) -> None:
-        self.camera.close()
-        self.plan_view.close()
-
-
 MAX_FAULT_MESSAGES = 20
 
 
@@ -222,12 +185,6 @@ def checked_target(driver: Driver, t: float, lo: np.ndarray, hi: np.ndarray, las
     except Exception as err:
         _fault(faults, f"target at {t:.3f} s: {type(err).__name__}: {err}")
         return last
-
-
-def _is_state(world: Any) -> bool:
-    from odeplan.backbones.state import StateBackbone
-
-    return isinstance(world.backbone, StateBackbone)
 
 
 def run_episode(
@@ -401,14 +358,3 @@ def run(
         "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
         **summary, "video": video, "episodes_detail": [r.record() for r in results],
     }  # fmt: skip
-
-
-def write_video(path: str | Path, frames: list[Any], fps: float = 20.0) -> None:
-    """Atomically: a temporary file renamed over ``path``."""
-    import imageio.v2 as imageio
-
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    imageio.mimsave(tmp, frames, fps=fps, macro_block_size=1)
-    tmp.replace(out)

@@ -323,7 +323,8 @@ def run(
     tracking_error_rad is, here, the mean distance [m] from the hand to its target."""
     from tqdm import tqdm
 
-    from sims.closed_loop import POLICIES, checkpoint_obs, make_driver, summarise, write_video
+    from sims.closed_loop import POLICIES, checkpoint_obs, make_driver, summarise
+    from sims.video import write_video
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
