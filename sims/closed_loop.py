@@ -29,6 +29,7 @@ from controllers import ControllerError, QPTracker, TrackingTarget
 from sims import scene
 from sims.env import Goal, PandaEnv
 from sims.experts import make_expert
+from sims.external import is_external
 from sims.robot import panda_tracker
 from sims.tracking import VIOLATION_TOL
 from sims.video import PlanView, write_video
@@ -133,6 +134,7 @@ class EpisodeResult:
     replan_ms: list[float]
     missed_deadlines: int
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
+    env_return: float | None = None  # the environment's own return, where it has one (Pusher)
 
     def record(self) -> dict[str, Any]:
         lat = np.asarray(self.replan_ms)
@@ -151,6 +153,7 @@ class EpisodeResult:
             "replan_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "replan_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "missed_deadlines": self.missed_deadlines,
+            **({"return": self.env_return} if self.env_return is not None else {}),
         }
 
 
@@ -263,7 +266,7 @@ def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
     status: Counter[str] = Counter()
     for r in results:
         status.update(r.qp_status)
-    return {
+    summary: dict[str, Any] = {
         "episodes": len(results),
         "success_rate": float(np.mean([r.success for r in results])) if results else 0.0,
         "time_to_success_s": float(np.median(times)) if times else None,
@@ -278,6 +281,10 @@ def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
         "wall_seconds": wall,
         "realtime_factor": sim / wall if wall > 0 else None,
     }
+    returns = [r.env_return for r in results if r.env_return is not None]
+    if returns:
+        summary["return_mean"] = float(np.mean(returns))
+    return summary
 
 
 def make_driver(
@@ -327,10 +334,10 @@ def run(
     progress: bool = True, **planner_kw: Any,
 ) -> dict[str, Any]:  # fmt: skip
     """Closed-loop episodes on seeds ``seed …``; returns the summary with per-episode records."""
-    if task.startswith("metaworld:"):
-        from sims import metaworld
+    if is_external(task):
+        from sims import external
 
-        return metaworld.run(task, policy, episodes, seed, checkpoint, mode, video, progress, **planner_kw)
+        return external.run(task, policy, episodes, seed, checkpoint, mode, video, progress, **planner_kw)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
     obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)

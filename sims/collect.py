@@ -14,6 +14,7 @@ from tqdm import tqdm
 from sims import scene
 from sims.env import PandaEnv
 from sims.experts import make_expert
+from sims.external import is_external
 from sims.recorder import Episode, EpisodeWriter
 from sims.tracking import TargetTracking
 
@@ -158,10 +159,10 @@ def collect(
 
     Attempt j uses seed ``seed + j``; failed attempts are skipped unless
     ``keep_failures``. Returns a summary (episodes in the file, attempts, successes)."""
-    if task.startswith("metaworld:"):  # Meta-World records at its own control rate (80 Hz)
-        from sims import metaworld
+    if is_external(task):  # a benchmark's own environment, recorded at its own control rate
+        from sims import external
 
-        return metaworld.collect(task, episodes, out, image_size, seed, keep_failures, max_attempts, progress)
+        return external.collect(task, episodes, out, image_size, seed, keep_failures, max_attempts, progress)
     env = TargetTracking(PandaEnv(task, image_size=image_size), frame_rate=frame_rate)
     writer = EpisodeWriter(
         out,

@@ -30,6 +30,7 @@ Needs the optional extra: ``pip install -e ".[metaworld]"``.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -173,6 +174,30 @@ class MetaWorldEnv:
             a = np.clip(self.policy.get_action(self._raw), -1.0, 1.0)
         return np.concatenate([self._raw[:3] + a[:3] * self.env.action_scale * TARGET_STEPS, a[3:4]])
 
+    def target_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Meta-World's mocap box for the hand, and the gripper command's [−1, 1]."""
+        return np.concatenate([self.env.mocap_low, [-1.0]]), np.concatenate([self.env.mocap_high, [1.0]])
+
+    def hold_target(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([obs["ee_pos"], [-1.0]])  # the hand where it is, gripper open
+
+    def target_error(self, target: np.ndarray, obs: dict[str, np.ndarray]) -> float:
+        """Distance [m] from the hand to its target."""
+        return float(np.linalg.norm(target[:3] - obs["ee_pos"]))
+
+    def tracker_report(self) -> tuple[Counter[str], int]:
+        return Counter(), 0  # the mocap moves the hand; no tracker of the project's runs
+
+    def env_args(self) -> dict[str, Any]:
+        return {
+            "env_name": self.task,
+            "type": "metaworld",
+            "env_kwargs": {"task": self.task, "image_size": self.image_size},
+            "frame_rate": self.frame_rate,
+            "action": "hand position target [m] (3) and gripper command in [-1, 1], sent as Meta-World's mocap action",
+            "action_layout": ACTION_LAYOUT,
+        }
+
     def observe(self) -> dict[str, np.ndarray]:
         raw, qpos = self._raw, self.env.data.qpos
         obs = {
@@ -199,155 +224,3 @@ class MetaWorldEnv:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # Meta-World's observation-space and gain warnings, every step
             yield
-
-
-def env_args(env: MetaWorldEnv) -> dict[str, Any]:
-    return {
-        "env_name": env.task,
-        "type": "metaworld",
-        "env_kwargs": {"task": env.task, "image_size": env.image_size},
-        "frame_rate": env.frame_rate,
-        "action": "hand position target [m] (3) and gripper command in [-1, 1], sent as Meta-World's mocap action",
-        "action_layout": ACTION_LAYOUT,
-    }
-
-
-def rollout(env: MetaWorldEnv, seed: int, policy: Any = None) -> Any:
-    """One episode from ``seed`` at Meta-World's control rate (80 Hz), the scripted expert
-    driving unless ``policy`` (observation dict → target (4,)) is given; ends at Meta-World's
-    success or its episode length, the final observation recorded too."""
-    from sims.collect import EpisodeBuffer
-
-    obs, _ = env.reset(seed)
-    buffer = EpisodeBuffer(obs)
-    success = False
-    while True:
-        target = env.expert_target() if policy is None else np.asarray(policy(obs), dtype=np.float64)
-        buffer.step(obs, env.time, np.concatenate([env.data.qpos, env.data.qvel]), target)
-        obs, reward, success, truncated, _ = env.step(target)
-        buffer.outcome(reward, success)
-        if success or truncated:
-            break
-    state = np.concatenate([env.data.qpos, env.data.qvel])
-    return buffer.finish(obs, env.time, state, env.goal, seed, success)
-
-
-def collect(
-    task: str, episodes: int, out: Any, image_size: int = 64, seed: int = 0, keep_failures: bool = False,
-    max_attempts: int | None = None, progress: bool = True,
-) -> dict[str, Any]:  # fmt: skip
-    """Record ``episodes`` scripted-expert demonstrations of a Meta-World task into ``out``
-    (resumes a partial file, as ``sims.collect.collect`` does for the project's own tasks)."""
-    from sims.collect import record_demos
-    from sims.recorder import EpisodeWriter
-
-    env = MetaWorldEnv(task, image_size=image_size)
-    writer = EpisodeWriter(out, env_args(env), {"language_instruction": env.instruction, "task": env.task})
-    try:
-        return record_demos(lambda k: rollout(env, k), writer, episodes, seed, keep_failures, max_attempts, progress,
-                            f"collect {task}")  # fmt: skip
-    finally:
-        env.close()
-
-
-class ExpertDriver:
-    """Meta-World's scripted expert at every control step (the oracle), as a closed-loop driver."""
-
-    name = "expert"
-
-    def __init__(self, env: MetaWorldEnv) -> None:
-        self.env = env
-
-    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
-        pass
-
-    def due(self, time: float) -> bool:
-        return False
-
-    def step(self, obs: dict[str, np.ndarray], time: float) -> None:
-        pass
-
-    def target(self, time: float) -> np.ndarray:
-        return self.env.expert_target()
-
-    def report(self) -> dict[str, Any]:
-        return {}
-
-    def defer(self, time: float) -> None:
-        pass
-
-
-def run_episode(env: MetaWorldEnv, driver: Any, seed: int, keep_frames: bool = False) -> Any:
-    """One closed-loop episode of a Meta-World task (way (a): hand targets through its mocap
-    action); never raises on a driver fault (the last good target is held, the fault counted)."""
-    import time as _time
-    from collections import Counter
-
-    from sims.closed_loop import _fault, checked_target, decide, episode_result
-
-    obs, _ = env.reset(seed)
-    assert env.goal is not None
-    faults: list[str] = []
-    last = np.concatenate([obs["ee_pos"], [-1.0]])  # hold the hand where it is, gripper open
-    lo = np.concatenate([env.env.mocap_low, [-1.0]])
-    hi = np.concatenate([env.env.mocap_high, [1.0]])
-    try:
-        driver.reset(obs, env.goal)
-    except Exception as err:
-        _fault(faults, f"reset: {type(err).__name__}: {err}")
-    errors: list[float] = []
-    frames: list[np.ndarray] = []
-    success, success_time = False, None
-    start = _time.perf_counter()
-    while True:
-        t = env.time
-        decide(driver, lambda o=obs: o, t, faults)  # the observation this step already made
-        last = checked_target(driver, t, lo, hi, last, faults)
-        errors.append(float(np.linalg.norm(last[:3] - obs["ee_pos"])))
-        obs, _, success, truncated, _ = env.step(last)
-        if keep_frames and "agentview_rgb" in obs:
-            frames.append(obs["agentview_rgb"])
-        if success:
-            success_time = env.time
-            break
-        if truncated:
-            break
-    return episode_result(seed, success_time, env.time, start, errors, Counter(), 0, faults, driver, frames)
-
-
-def run(
-    task: str, policy: str = "planner", episodes: int = 50, seed: int = 1000, checkpoint: Any = None,
-    mode: str = "sequential", video: str | None = None, progress: bool = True, **planner_kw: Any,
-) -> dict[str, Any]:  # fmt: skip
-    """``odeplan run`` for a Meta-World task: the same drivers and summary as the Panda tasks.
-    tracking_error_rad is, here, the mean distance [m] from the hand to its target."""
-    from tqdm import tqdm
-
-    from sims.closed_loop import POLICIES, checkpoint_obs, make_driver, summarise
-    from sims.video import write_video
-
-    if policy not in POLICIES:
-        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    if policy != "expert" and checkpoint is None:
-        raise FileNotFoundError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
-    obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)
-    env = MetaWorldEnv(task, image_size=64 if (obs_kind == "pixels" or video) else 0)
-    try:
-        driver: Any = (
-            ExpertDriver(env) if policy == "expert" else make_driver(policy, env, checkpoint, mode, **planner_kw)[0]
-        )
-        results = []
-        bar = tqdm(range(episodes), desc=f"{policy} {task}", disable=not progress)
-        for k in bar:
-            results.append(run_episode(env, driver, seed + k, keep_frames=bool(video)))
-            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
-        frames = [f for r in results for f in (r.frames + r.frames[-1:] * 10)]
-        if video and frames:
-            write_video(video, frames, fps=env.frame_rate / 2)
-    finally:
-        env.close()
-    return {
-        "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
-        "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
-        **summarise(results), "video": video, "episodes_detail": [r.record() for r in results],
-    }  # fmt: skip

@@ -10,7 +10,8 @@ import pytest
 pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
 from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
-from sims.metaworld import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, run_episode, task_names
+from sims.external import run_episode
+from sims.metaworld import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, task_names
 
 
 @pytest.fixture(scope="module")
