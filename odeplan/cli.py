@@ -17,24 +17,24 @@ from typing import Any
 from odeplan.exceptions import OdeplanError, UsageError
 
 TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
+TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3 or gym:Pusher-v5"
 
 
 def _task(text: str) -> str:
-    """One of the project's tasks, or any Meta-World task as ``metaworld:<name>-v3``."""
+    """One of the project's tasks, a Meta-World task (``metaworld:<name>-v3``) or ``gym:Pusher-v5``."""
     if text in TASK_CHOICES:
         return text
-    if text.startswith("metaworld:"):
+    if ":" in text:
         from sims.exceptions import SimError
-        from sims.metaworld import check_task
+        from sims.external import check_task
 
         try:
-            check_task(text)
+            return check_task(text)
         except SimError as err:
             raise argparse.ArgumentTypeError(str(err)) from None
-        return text
     raise argparse.ArgumentTypeError(
-        f"unknown task {text!r}; expected one of {', '.join(TASK_CHOICES)} "
-        "or metaworld:<task>-v3 (e.g. metaworld:push-v3)"
+        f"unknown task {text!r}; expected one of {', '.join(TASK_CHOICES)}, "
+        "metaworld:<task>-v3 (e.g. metaworld:push-v3) or gym:Pusher-v5"
     )
 
 
@@ -185,6 +185,10 @@ def _bench_suite(args: argparse.Namespace) -> int:
     names = {"planner": f"planner ({args.mode})", "bc": "behaviour cloning", "planner_multitask": "planner, multi-task",
              "bc_multitask": "behaviour cloning, multi-task", "expert": "expert"}  # fmt: skip
     print(table(rows, ["task", *(names[c] for c in cols), "planner replan ms p50"]))
+    returns = [[task, *(r.get(f"{c}_return", "") for c in ("planner", "bc", "expert"))]
+               for task, r in result["tasks"].items() if "expert_return" in r]  # fmt: skip
+    if returns:
+        print(table(returns, ["task", "planner return", "behaviour cloning return", "expert return"]))
     write_json(args.json, result)
     return 0
 
@@ -404,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("collect", help="record scripted-expert demonstrations to HDF5")
-    p.add_argument("--task", type=_task, default="push", help="push, pickplace, reach, drawer or metaworld:<task>-v3")
+    p.add_argument("--task", type=_task, default="push", help=TASK_HELP)
     p.add_argument("--episodes", type=_positive_int, default=200, help="episodes the file should hold")
     p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
     p.add_argument("--image-size", type=_image_size, default=64)
@@ -427,8 +431,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
     p.add_argument("--lr", type=_positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
     p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
-    p.add_argument("--suite", choices=("metaworld",), default="metaworld", help="suite: the benchmark")
-    p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: the suite's six)")
+    p.add_argument(
+        "--suite",
+        choices=("metaworld", "gym"),
+        default="metaworld",
+        help="the benchmark: metaworld (six tasks) or gym (Pusher-v5)",
+    )
+    p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: all the suite's)")
     p.add_argument("--episodes", type=_positive_int, default=50, help="suite: closed-loop episodes per policy")
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="suite: head")
     p.add_argument(
@@ -511,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train_idm)
 
     p = sub.add_parser("run", help="closed-loop episodes: planner, baselines or the expert, with figures")
-    p.add_argument("--task", type=_task, default="push", help="push, pickplace, reach, drawer or metaworld:<task>-v3")
+    p.add_argument("--task", type=_task, default="push", help=TASK_HELP)
     p.add_argument("--policy", choices=("planner", "bc", "expert", "open-loop"), default="planner")
     p.add_argument("--episodes", type=_positive_int, default=50)
     p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")

@@ -1,6 +1,6 @@
 """``odeplan bench suite``: planner, behaviour cloning and the expert over a benchmark's tasks.
 
-For every task of the suite (Meta-World's six by default) the checkpoint folder
+For every task of the suite (Meta-World's six by default, or Gymnasium's Pusher-v5) the checkpoint folder
 ``<root>/<task>/ck`` (``world/``, ``idm-<mode>/``, ``bc/``) is run in closed loop on
 the same seeds for the ODEWorld planner, the behaviour-cloning head and the scripted
 expert. With ``prepare`` a missing folder is made first by the project's own commands,
@@ -17,8 +17,9 @@ from typing import Any
 
 SUITES = {
     "metaworld": ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "door-open-v3", "button-press-v3"),
+    "gym": ("Pusher-v5",),
 }
-PREFIXES = {"metaworld": "metaworld:"}
+PREFIXES = {"metaworld": "metaworld:", "gym": "gym:"}
 
 
 def suite_tasks(suite: str, tasks: str | None) -> list[str]:
@@ -30,11 +31,10 @@ def suite_tasks(suite: str, tasks: str | None) -> list[str]:
     names = [t.strip() for t in tasks.split(",") if t.strip()] if tasks else list(SUITES[suite])
     prefix = PREFIXES[suite]
     names = [n if n.startswith(prefix) else prefix + n for n in names]
-    if suite == "metaworld":
-        from sims.metaworld import check_task
+    from sims.external import check_task
 
-        for name in names:
-            check_task(name)  # an unknown name fails here, before anything is trained
+    for name in names:
+        check_task(name)  # an unknown name fails here, before anything is trained
     return names
 
 
@@ -103,6 +103,8 @@ def bench_suite(
         for policy in ("planner", "bc", "expert"):
             r = run(task, policy, episodes, seed, None if policy == "expert" else ck, mode, progress=progress)
             row[policy] = r["success_rate"]
+            if "return_mean" in r:  # the environment's own return, beside success (Pusher)
+                row[f"{policy}_return"] = r["return_mean"]
             if policy == "planner":
                 row.update(replan_ms_p50=r["replan_ms_p50"], missed_deadlines=r["missed_deadlines"],
                            faults=r["faults"], realtime_factor=r["realtime_factor"])  # fmt: skip

@@ -45,3 +45,77 @@ def test_tracker_reaches_joint_targets_within_the_control_range_and_the_joint_ra
     assert truncated and pusher.limit_violations == 0
     with pytest.raises(InvalidActionError, match="7 finite joint positions"):
         pusher.step(np.zeros(8))
+
+
+def test_the_scripted_expert_pushes_the_object_to_the_goal(pusher):
+    """Seeds from the closed-loop range; the expert is judged by Pusher's own 5 cm test at the end."""
+    for seed in (1000, 1001):
+        obs, _ = pusher.reset(seed)
+        start = np.linalg.norm(obs["object_state"][:2] - obs["object_state"][3:5])
+        for _ in range(EPISODE_FRAMES):
+            obs, _, terminated, truncated, info = pusher.step(pusher.expert_target())
+        assert truncated and not terminated
+        assert info["success"] and pusher.object_to_goal() < 0.03 < start
+        assert pusher.limit_violations == 0
+        goal = pusher.goal.state["object_state"]  # the goal observation is where the expert ends
+        assert np.linalg.norm(goal[:2] - goal[3:5]) < 0.05
+
+
+@pytest.mark.slow
+def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
+    from sims.external import ExpertDriver, run_episode
+
+    results = [run_episode(pusher, ExpertDriver(pusher), seed) for seed in range(2000, 2012)]
+    assert sum(r.success for r in results) >= 11
+    assert all(r.limit_violations == 0 and r.faults == 0 and r.env_return is not None for r in results)
+
+
+def test_task_names_and_what_pusher_cannot_do(tmp_path):
+    import argparse
+
+    from odeplan.cli import _task
+    from sims.exceptions import SimError
+    from sims.external import run
+
+    assert _task("gym:Pusher-v5") == "gym:Pusher-v5"
+    with pytest.raises(argparse.ArgumentTypeError, match="gym:Pusher-v5"):
+        _task("gym:Ant-v5")
+    with pytest.raises(SimError, match="no camera"):
+        run("gym:Pusher-v5", "expert", episodes=1, video=str(tmp_path / "v.mp4"), progress=False)
+
+
+def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
+    """The CLI chain on Pusher: demonstrations (an arm without fingers), a world model, heads, a run."""
+    import json
+
+    from odeplan.cli import main
+    from odeplan.data import EpisodeReader
+    from sims.pusher import ACTION_LAYOUT
+
+    data = tmp_path / "pusher.hdf5"
+    assert main(["collect", "--task", "gym:Pusher-v5", "--episodes", "2", "--out", str(data), "--image-size", "0",
+                 "--quiet"]) == 0  # fmt: skip
+    reader = EpisodeReader(data)
+    episode = reader.episode(0)
+    assert len(reader) == 2 and reader.env_args["action_layout"] == ACTION_LAYOUT and reader.fps == 20.0
+    assert episode.success and episode.actions.shape == (EPISODE_FRAMES + 1, 7)
+    assert episode.obs["gripper_states"].shape == (EPISODE_FRAMES + 1, 0)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "wm"), "--size", "ci", "--steps", "10",
+                 "--quiet"]) == 0  # fmt: skip
+    ck = tmp_path / "ck"
+    for mode, folder in (("velocity", "idm-velocity"), ("bc", "bc")):
+        out = tmp_path / mode
+        assert main(["train-idm", "--world", str(tmp_path / "wm" / "checkpoint"), "--data", str(data), "--out",
+                     str(out), "--mode", mode, "--steps", "10", "--quiet"]) == 0  # fmt: skip
+        (ck / folder).mkdir(parents=True)
+        for name in ("config.json", "model.safetensors"):
+            (ck / folder / name).write_bytes((out / "checkpoint" / name).read_bytes())
+    (ck / "world").mkdir()
+    for name in ("config.json", "model.safetensors"):
+        (ck / "world" / name).write_bytes((tmp_path / "wm" / "checkpoint" / name).read_bytes())
+    report = tmp_path / "run.json"
+    argv = ["run", "--task", "gym:Pusher-v5", "--checkpoint", str(ck), "--mode", "velocity", "--episodes", "1"]
+    assert main([*argv, "--json", str(report), "--quiet"]) == 0
+    summary = json.loads(report.read_text())
+    assert summary["episodes"] == 1 and summary["faults"] == 0 and summary["limit_violations"] == 0
+    assert summary["sim_seconds"] == pytest.approx(5.0) and summary["return_mean"] < 0  # Pusher's reward is a cost
