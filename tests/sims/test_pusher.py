@@ -73,13 +73,13 @@ def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
 def test_task_names_and_what_pusher_cannot_do(tmp_path):
     import argparse
 
-    from odeplan.cli import _task
+    from odeplan.cli.args import task_name
     from sims.exceptions import SimError
     from sims.external import run
 
-    assert _task("gym:Pusher-v5") == "gym:Pusher-v5"
+    assert task_name("gym:Pusher-v5") == "gym:Pusher-v5"
     with pytest.raises(argparse.ArgumentTypeError, match="gym:Pusher-v5"):
-        _task("gym:Ant-v5")
+        task_name("gym:Ant-v5")
     with pytest.raises(SimError, match="no camera"):
         run("gym:Pusher-v5", "expert", episodes=1, video=str(tmp_path / "v.mp4"), progress=False)
 

@@ -1,0 +1,89 @@
+"""Argument types of the command line and the two ways it prints results (a table, JSON)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
+TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3 or gym:Pusher-v5"
+
+
+def task_name(text: str) -> str:
+    """One of the project's tasks, a Meta-World task (``metaworld:<name>-v3``) or ``gym:Pusher-v5``."""
+    if text in TASK_CHOICES:
+        return text
+    if ":" in text:
+        from sims.exceptions import SimError
+        from sims.external import check_task
+
+        try:
+            return check_task(text)
+        except SimError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+    raise argparse.ArgumentTypeError(
+        f"unknown task {text!r}; expected one of {', '.join(TASK_CHOICES)}, "
+        "metaworld:<task>-v3 (e.g. metaworld:push-v3) or gym:Pusher-v5"
+    )
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {value}")
+    return value
+
+
+def image_size_arg(text: str) -> int:
+    value = int(text)
+    if value != 0 and not 16 <= value <= 1024:
+        raise argparse.ArgumentTypeError(f"image size must be 0 (no images) or in [16, 1024], got {value}")
+    return value
+
+
+def rate_arg(text: str) -> float:
+    value = float(text)
+    if not 1.0 <= value <= 500.0:
+        raise argparse.ArgumentTypeError(f"frame rate must be in [1, 500] Hz, got {value}")
+    return value
+
+
+def write_json(path: str | None, payload: dict[str, Any]) -> None:
+    """Write ``payload`` as JSON (atomically: temporary file, then rename)."""
+    if not path:
+        return
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out}")
+
+
+def table(rows: list[list[Any]], header: list[str]) -> str:
+    """A markdown table."""
+
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)

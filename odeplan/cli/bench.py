@@ -1,0 +1,127 @@
+"""``odeplan bench``: the benchmarks that print figures and write JSON."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from odeplan.cli.args import TASK_CHOICES, table, write_json
+from odeplan.exceptions import UsageError
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from sims import bench
+
+    if args.what == "world-model":
+        return _bench_world(args)
+    if args.what == "suite":
+        return _bench_suite(args)
+    if args.what == "replan":
+        return _bench_replan(args)
+    if args.what == "tracker":
+        result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
+        rows = [
+            [name, r["median_us"], r["p99_us"], r.get("violations", ""), r.get("tracking_error_rad", "")]
+            for name, r in result["backends"].items()
+        ]
+        print(table(rows, ["backend", "median µs", "p99 µs", "violations", "tracking error rad"]))
+        print(
+            f"default (osqp direct): unconstrained minimiser taken in {result['unconstrained_fraction']:.0%} of steps"
+        )
+    elif args.what == "sim":
+        result = bench.bench_sim(args.task, seconds=args.seconds, progress=not args.quiet)
+        row = [result["task"], result["realtime_factor"], result["realtime_factor_with_expert"], result["render_ms"]]
+        print(table([row], ["task", "RTF (env + tracker)", "RTF (with expert IK)", "render ms / 64×64 frame"]))
+    else:
+        tasks = [args.task] if args.task else list(TASK_CHOICES)
+        result = bench.bench_experts(tasks, seeds=args.seeds, progress=not args.quiet)
+        rows = [[t, result["success"][t], result["time_to_success_s"][t], result["limit_violations"][t]] for t in tasks]
+        print(table(rows, ["task", "success", "time to success s", "limit violations"]))
+    write_json(args.json, result)
+    return 0
+
+
+def _bench_suite(args: argparse.Namespace) -> int:
+    from sims.suite import bench_suite
+
+    root = args.out or f"runs/{args.suite}"
+    result = bench_suite(
+        args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
+        demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
+    )  # fmt: skip
+    cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
+    rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
+    rows.append(["mean", *(result["mean"][c] for c in cols), ""])
+    names = {"planner": f"planner ({args.mode})", "bc": "behaviour cloning", "planner_multitask": "planner, multi-task",
+             "bc_multitask": "behaviour cloning, multi-task", "expert": "expert"}  # fmt: skip
+    print(table(rows, ["task", *(names[c] for c in cols), "planner replan ms p50"]))
+    returns = [[task, *(r.get(f"{c}_return", "") for c in ("planner", "bc", "expert"))]
+               for task, r in result["tasks"].items() if "expert_return" in r]  # fmt: skip
+    if returns:
+        print(table(returns, ["task", "planner return", "behaviour cloning return", "expert return"]))
+    write_json(args.json, result)
+    return 0
+
+
+def _bench_replan(args: argparse.Namespace) -> int:
+    from odeplan.bench_replan import bench_replan
+    from sims.closed_loop import run
+
+    quick = args.size == "ci"
+    result = bench_replan(
+        latents=(64,) if quick else (32, 64, 128), solver_steps=(1, 2) if quick else (1, 2, 5),
+        repeats=10 if quick else 50, progress=not args.quiet,
+    )  # fmt: skip
+    rows = [
+        [r["obs"], r["latent_dim"], r["solver_steps"], r["batch"], r["encode_ms_p50"], r["integrate_ms_p50"],
+         r["decode_ms_p50"], r["inverse_dynamics_ms_p50"], r["replan_ms_p50"], r["replan_ms_p99"],
+         r["replans_per_s"], r["discrete_replan_ms_p50"], r["discrete_over_ode"]]
+        for r in result["rows"]
+    ]  # fmt: skip
+    print(table(rows, ["obs", "latent", "RK4 steps", "batch", "encode ms", "integrate ms", "decode ms", "IDM ms",
+                       "replan p50 ms", "p99 ms", "replans/s", "discrete p50 ms", "discrete/ODE"]))  # fmt: skip
+    import torch
+
+    torch.set_num_threads(1)
+    loop = run(args.task or "push", "planner", episodes=2 if quick else 5, checkpoint=args.checkpoint,
+               progress=not args.quiet)  # fmt: skip
+    result["realtime_factor"] = loop["realtime_factor"]
+    result["closed_loop"] = {k: v for k, v in loop.items() if k != "episodes_detail"}
+    print(f"closed loop ({loop['obs']} planner, {loop['task']}): real-time factor {loop['realtime_factor']:.2f}, "
+          f"replan p50 {loop['replan_ms_p50']:.2f} ms, missed deadlines {loop['missed_deadlines']}")  # fmt: skip
+    write_json(args.json, result)
+    return 0
+
+
+def _bench_world(args: argparse.Namespace) -> int:
+    from odeplan.bench_world import VARIANTS, bench_world_model
+
+    data = args.data
+    if args.backbone and data is None:
+        raise UsageError("bench world-model --backbone needs --data: the frames the backbone encodes")
+    if data is None:  # collect Push demonstrations first
+        from sims.collect import collect
+
+        episodes = {"ci": 40, "default": 100}[args.size]
+        data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")
+        collect("push", episodes, data, image_size=0, progress=not args.quiet)
+    result = bench_world_model(
+        data, args.size, out=args.out, progress=not args.quiet, lr=args.lr or 1e-4, backbone_dir=args.backbone
+    )
+    pixels = result["odeworld"]["psnr_16"] is not None
+    cols = ["state_mse_16", "state_mse_64", "dyn_recon_mse", "effective_rank", "latent_dim"]
+    cols += ["psnr_16", "psnr_64", "ssim_64", "dyn_recon_psnr"] if pixels else []
+    rows = [[name, *(result[name][c] for c in cols)] for name in VARIANTS]
+    blank = [""] * (len(cols) - 2)
+    copy_psnr = [result["copy_psnr_16"], result["copy_psnr_64"], "", ""] if pixels else []
+    rows.append(["copy first frame", result["copy_state_mse_16"], result["copy_state_mse_64"], *blank[:3], *copy_psnr])
+    rows.append(["linear extrapolation", result["linear_state_mse_16"], result["linear_state_mse_64"], *blank])
+    unit = "feature" if result["obs"] != "state" else "state"
+    print(table(rows, ["model", *(c.replace("state_mse", f"{unit} MSE").replace("_", " ") for c in cols)]))
+    extra = ["interp_mse", "linear_interp_mse", "backward_16", "backward_copy_16", "rollout64_ms"]
+    extra += (
+        ["ae_psnr", "interp_psnr", "linear_interp_psnr", "backward_psnr_16", "backward_copy_psnr_16"] if pixels else []
+    )
+    print(table([[k, result[k]] for k in [*extra, "feature_effective_rank"]], ["", "value"]))
+    write_json(args.json, result)
+    return 0

@@ -1,0 +1,195 @@
+"""The commands of ``odeplan`` other than ``bench``, each importing what it needs when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from odeplan.cli.args import table, write_json
+from odeplan.exceptions import UsageError
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from sims.collect import collect
+
+    summary = collect(
+        args.task,
+        args.episodes,
+        args.out,
+        image_size=args.image_size,
+        frame_rate=args.frame_rate,
+        seed=args.seed,
+        keep_failures=args.keep_failures,
+        progress=not args.quiet,
+    )
+    print(
+        f"{summary['path']}: {summary['episodes']} episodes "
+        f"({summary['successes']}/{summary['attempts']} expert successes this run)"
+    )
+    return 0 if summary["episodes"] >= args.episodes else 1
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from odeplan.train import train_world_model
+
+    result = train_world_model(
+        args.data, args.out, size=args.size, steps=args.steps, lr=args.lr, seed=args.seed, obs=args.obs,
+        backbone_dir=args.backbone, jvp=args.jvp, stop_gradient=not args.no_stop_gradient, resume=args.resume,
+        progress=not args.quiet, normalise_velocity=args.normalise_velocity,
+    )  # fmt: skip
+    if result is None:  # under torchrun only rank 0 evaluates and writes
+        return 0
+    rows = [[k, v] for k, v in sorted(result.items())]
+    unit = "feature MSE" if args.obs == "pixels" else "normalised state MSE"
+    print(table(rows, [f"held-out metric ({unit}; PSNR in dB)", "value"]))
+    write_json(args.json or str(Path(args.out) / "eval.json"), {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
+def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from odeplan.backbones.conv import ConvConfig
+    from odeplan.backbones.images import episode_frames
+    from odeplan.backbones.train_conv import train_backbone
+
+    size = int(episode_frames(args.data)[0][0].shape[1])
+    result = train_backbone(
+        args.data, args.out, ConvConfig(image_size=size, channels=args.channels), steps=args.steps, seed=args.seed,
+        progress=not args.quiet,
+    )  # fmt: skip
+    print(f"{args.out}: held-out reconstruction PSNR {result['ae_psnr']:.2f} dB")
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    import torch
+
+    from odeplan.backbones.state import StateBackbone
+    from odeplan.data import EpisodeReader
+    from odeplan.predict import plot_latents, plot_states, predicted_tokens, write_video
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.checkpoint)
+    out = Path(args.out)
+    episodes = list(EpisodeReader(args.data).episodes())
+    if not 0 <= args.episode < len(episodes):
+        raise UsageError(f"episode {args.episode} out of range; the file has {len(episodes)}")
+    stamps = [e.timestamps for e in episodes]
+    pixels = not isinstance(world.backbone, StateBackbone)
+    with torch.inference_mode():
+        if pixels:
+            tokens = [world.backbone.encode(torch.from_numpy(e.obs["agentview_rgb"])).numpy() for e in episodes]
+        else:
+            tokens = [world.backbone.encode(e.obs).numpy() for e in episodes]
+    states, ts = tokens[args.episode], stamps[args.episode]
+    pred, nearest = predicted_tokens(world, states, ts, args.anchor, args.frames, args.fps, args.backward)
+    first: Path | None = None
+    if pixels and not world.backbone.has_decoder:
+        print("this backbone has no pixel decoder (DINOv2): no video of predicted frames, only the latent plot")
+    elif pixels:
+        with torch.inference_mode():
+            decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
+        real = episodes[args.episode].obs["agentview_rgb"][nearest]
+        first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
+    else:
+        first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
+    shown = range(min(len(tokens), 6))
+    second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
+    for written in (first, second):
+        if written is not None:
+            print(f"wrote {written}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from odeplan.backbones.state import StateBackbone
+    from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.checkpoint, args.method, args.step)
+    pixels = not isinstance(world.backbone, StateBackbone)
+    frames: list[Any] = []
+    if pixels:
+        from odeplan.backbones.images import episode_frames, pixel_episodes
+
+        _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint))
+        if world.backbone.has_decoder:
+            frames = episode_frames(args.data)[0]
+    else:
+        from odeplan.data import EpisodeReader
+
+        eps = list(EpisodeReader(args.data).episodes())
+        episodes = [world.tokens(e.obs).numpy() for e in eps]
+        stamps = [e.timestamps for e in eps]
+    held = len(episodes) if args.all else max(1, len(episodes) // 10)
+    test_eps, test_ts = episodes[-held:], stamps[-held:]
+    errors = prediction_errors(world, test_eps, test_ts)
+    result: dict[str, float] = {
+        "mse_16": errors["model_16"], "mse_64": errors["model_64"],
+        "copy_mse_16": errors["copy_16"], "copy_mse_64": errors["copy_64"],
+        "linear_mse_16": errors["linear_16"], "linear_mse_64": errors["linear_64"],
+        "dyn_recon_mse": reconstruction_error(world, test_eps),
+        **latent_ranks(world, test_eps),
+        "ms_per_frame": rollout_ms(world, world.model.config.tokens) / 64,
+        "episodes": float(held),
+    }  # fmt: skip
+    if world.objective != "discrete":
+        result.update(backward_error(world, test_eps, frames=frames[-held:] if frames else None))
+    if frames:
+        from odeplan.evaluate import pixel_scores
+
+        result.update(pixel_scores(world, frames[-held:], test_eps, test_ts))
+    unit = "feature MSE" if pixels else "normalised state MSE"
+    print(table([[k, v] for k, v in result.items()], [f"held-out metric ({unit}; PSNR in dB)", "value"]))
+    write_json(args.json, {k: float(np.float64(v)) for k, v in result.items()})
+    return 0
+
+
+def world_backbone_dir(checkpoint_dir: str) -> str:
+
+    config = json.loads((Path(checkpoint_dir) / "config.json").read_text())
+    return str(config["backbone"]["directory"])
+
+
+def cmd_train_idm(args: argparse.Namespace) -> int:
+    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.world import ODEWorld
+
+    world = ODEWorld.load(args.world)
+    config = IDMConfig(
+        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step
+    )
+    train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
+    result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
+    print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
+    write_json(args.json, result)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from sims.closed_loop import run
+
+    summary = run(
+        args.task, args.policy, args.episodes, args.seed, args.checkpoint, args.mode, args.video,
+        progress=not args.quiet,
+    )  # fmt: skip
+    print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
+    write_json(args.json, summary)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sims.demo import run_demo
+
+    summary = run_demo(
+        args.task, args.episodes, video=args.video, seed=args.seed, checkpoint=args.checkpoint,
+        progress=not args.quiet, mode=args.mode,
+    )  # fmt: skip
+    print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
+    write_json(args.json, summary)
+    return 0

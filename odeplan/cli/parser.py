@@ -1,0 +1,177 @@
+"""The ``odeplan`` argument parser and its entry point."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from odeplan.cli.args import TASK_CHOICES, TASK_HELP, image_size_arg, positive_float, positive_int, rate_arg, task_name
+from odeplan.cli.bench import cmd_bench
+from odeplan.cli.commands import (
+    cmd_collect,
+    cmd_demo,
+    cmd_eval,
+    cmd_predict,
+    cmd_run,
+    cmd_train,
+    cmd_train_backbone,
+    cmd_train_idm,
+)
+from odeplan.exceptions import OdeplanError, UsageError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="odeplan", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="record scripted-expert demonstrations to HDF5")
+    p.add_argument("--task", type=task_name, default="push", help=TASK_HELP)
+    p.add_argument("--episodes", type=positive_int, default=200, help="episodes the file should hold")
+    p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
+    p.add_argument("--image-size", type=image_size_arg, default=64)
+    p.add_argument("--frame-rate", type=rate_arg, default=20.0, help="[Hz]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite")
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite"))
+    p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
+    p.add_argument("--steps", type=positive_int, default=2000, help="tracker: control steps per repeat")
+    p.add_argument("--repeats", type=positive_int, default=3, help="tracker: repeats")
+    p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
+    p.add_argument("--seeds", type=positive_int, default=100, help="experts: seeds per task")
+    p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget; replan: grid")
+    p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
+    p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
+    p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
+    p.add_argument("--lr", type=positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
+    p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
+    p.add_argument(
+        "--suite",
+        choices=("metaworld", "gym"),
+        default="metaworld",
+        help="the benchmark: metaworld (six tasks) or gym (Pusher-v5)",
+    )
+    p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: all the suite's)")
+    p.add_argument("--episodes", type=positive_int, default=50, help="suite: closed-loop episodes per policy")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="suite: head")
+    p.add_argument(
+        "--prepare",
+        choices=("ci", "default"),
+        default=None,
+        help="suite: make missing checkpoints (collect, train, train-idm) at this size",
+    )
+    p.add_argument("--demos", type=positive_int, default=200, help="suite --prepare: demonstrations per task")
+    p.add_argument("--multitask", action="store_true", help="suite: also one model trained on all the tasks")
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("train", help="train ODEWorld (PT-Flow) on demonstrations")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations")
+    p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv, eval.json")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument(
+        "--backbone",
+        default=None,
+        help="pixels: the image backbone, a folder from odeplan train-backbone or a saved DINOv2 model",
+    )
+    p.add_argument("--size", choices=("ci", "default"), default="default")
+    p.add_argument("--steps", type=positive_int, default=None, help="override the size's step count")
+    p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate of AdamW")
+    p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
+    p.add_argument("--no-stop-gradient", action="store_true")
+    p.add_argument("--normalise-velocity", action="store_true", help="velocity loss divided by the target's scale")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("predict", help="video / plots of a trained model's predictions for one episode")
+    p.add_argument("--checkpoint", required=True, help="a run's checkpoint folder")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--anchor", type=int, default=0, help="frame predicted from")
+    p.add_argument("--frames", type=positive_int, default=64, help="frames to predict")
+    p.add_argument("--fps", type=rate_arg, default=20.0, help="prediction rate [Hz] (any; not only the recorded)")
+    p.add_argument("--backward", action="store_true", help="predict backward in time from the anchor")
+    p.add_argument("--gif", action="store_true", help="a gif instead of an mp4")
+    p.add_argument("--out", default="runs/predict")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("train-backbone", help="train the convolutional image backbone on episode frames")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="backbone checkpoint folder")
+    p.add_argument("--steps", type=positive_int, default=3000)
+    p.add_argument("--channels", type=positive_int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_backbone)
+
+    p = sub.add_parser("eval", help="score a trained world model on held-out episodes (markdown table, JSON)")
+    p.add_argument("--checkpoint", required=True, help="a run's checkpoint folder")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations; the last tenth is held out")
+    p.add_argument("--all", action="store_true", help="score every episode of the file (a file not trained on)")
+    p.add_argument("--method", choices=("euler", "midpoint", "rk4", "dopri5"), default="rk4")
+    p.add_argument("--step", type=positive_float, default=0.05, help="solver step in τ")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("train-idm", help="train the inverse-dynamics head (or the BC baseline) on a world model")
+    p.add_argument("--world", required=True, help="the world model's checkpoint folder (kept frozen)")
+    p.add_argument("--data", required=True, help="HDF5 demonstrations with goals")
+    p.add_argument("--out", required=True, help="run folder: checkpoint/, log.csv")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity", "bc"), default="sequential")
+    p.add_argument("--steps", type=positive_int, default=4000)
+    p.add_argument("--hidden", type=positive_int, default=256)
+    p.add_argument("--no-observation", action="store_true", help="the head sees the plan, not s_t")
+    p.add_argument("--no-goal", action="store_true", help="the head sees the plan without the goal's tokens")
+    p.add_argument("--step", type=positive_float, default=0.125, help="the planning ODE solver's step in τ")
+    p.add_argument("--lr", type=positive_float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_idm)
+
+    p = sub.add_parser("run", help="closed-loop episodes: planner, baselines or the expert, with figures")
+    p.add_argument("--task", type=task_name, default="push", help=TASK_HELP)
+    p.add_argument("--policy", choices=("planner", "bc", "expert", "open-loop"), default="planner")
+    p.add_argument("--episodes", type=positive_int, default=50)
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")
+    p.add_argument("--checkpoint", default=None, help="folder with world/, idm-<mode>/, bc/ (default: shipped)")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
+    p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
+    p.add_argument("--json", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
+    p.add_argument("--task", choices=TASK_CHOICES, default="push")
+    p.add_argument("--episodes", type=positive_int, default=3)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-<mode>/ (default: shipped)")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity")
+    p.add_argument("--video", default="runs/demo.mp4")
+    p.add_argument("--json", default="runs/demo.json")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "what", None) == "sim" and args.task is None:
+        args.task = "push"
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted; finished work was kept", file=sys.stderr)
+        return 130
+    except (OdeplanError, UsageError, ValueError, KeyError, OSError) as err:
+        print(f"odeplan {args.command}: error: {err}", file=sys.stderr)
+        return 2
