@@ -154,15 +154,20 @@ def collect(
     keep_failures: bool = False,
     max_attempts: int | None = None,
     progress: bool = True,
+    target_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Record ``episodes`` expert demonstrations into ``out`` (resumes a partial file).
 
     Attempt j uses seed ``seed + j``; failed attempts are skipped unless
-    ``keep_failures``. Returns a summary (episodes in the file, attempts, successes)."""
+    ``keep_failures``. Returns a summary (episodes in the file, attempts, successes).
+    ``target_noise`` (benchmark tasks only): see ``sims.external.rollout``."""
     if is_external(task):  # a benchmark's own environment, recorded at its own control rate
         from sims import external
 
-        return external.collect(task, episodes, out, image_size, seed, keep_failures, max_attempts, progress)
+        return external.collect(task, episodes, out, image_size, seed, keep_failures, max_attempts, progress,
+                                target_noise)  # fmt: skip
+    if target_noise:
+        raise ValueError(f"target_noise is for the benchmark tasks (metaworld:…, gym:…); {task!r} records without")
     env = TargetTracking(PandaEnv(task, image_size=image_size), frame_rate=frame_rate)
     writer = EpisodeWriter(
         out,

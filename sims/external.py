@@ -61,18 +61,29 @@ def make_env(task: str, image_size: int = 0) -> Any:
     return PusherEnv(image_size=image_size)
 
 
-def rollout(env: Any, seed: int, policy: Any = None) -> Any:
+def rollout(env: Any, seed: int, policy: Any = None, target_noise: float = 0.0) -> Any:
     """One episode from ``seed`` at the environment's control rate, its scripted expert driving
-    unless ``policy`` (observation dict → target) is given; the final observation is recorded."""
+    unless ``policy`` (observation dict → target) is given; the final observation is recorded.
+
+    ``target_noise`` > 0: the target executed at each step is the recorded one plus Gaussian
+    noise of that standard deviation on its position part (the first ``relative_dims`` values
+    of the environment's action layout), so that the demonstrations show the expert correcting
+    the errors a learnt policy makes (DART); the expert's own, clean targets are recorded."""
     from sims.collect import EpisodeBuffer
 
     obs, _ = env.reset(seed)
     buffer = EpisodeBuffer(obs)
     success = False
+    rng = np.random.default_rng([seed, 7])
+    position_dims = int(env.env_args()["action_layout"]["relative_dims"])
     while True:
         target = env.expert_target() if policy is None else np.asarray(policy(obs), dtype=np.float64)
         buffer.step(obs, env.time, np.concatenate([env.data.qpos, env.data.qvel]), target)
-        obs, reward, terminated, truncated, info = env.step(target)
+        executed = target.copy()
+        if target_noise > 0:
+            executed[:position_dims] += rng.normal(0.0, target_noise, position_dims)
+            executed = np.clip(executed, *env.target_bounds())
+        obs, reward, terminated, truncated, info = env.step(executed)
         success = bool(info["success"])
         buffer.outcome(reward, terminated or (truncated and success))
         if terminated or truncated:
@@ -83,18 +94,22 @@ def rollout(env: Any, seed: int, policy: Any = None) -> Any:
 
 def collect(
     task: str, episodes: int, out: Any, image_size: int = 0, seed: int = 0, keep_failures: bool = False,
-    max_attempts: int | None = None, progress: bool = True,
+    max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
-    partial file, as ``sims.collect.collect`` does for the project's own tasks)."""
+    partial file, as ``sims.collect.collect`` does for the project's own tasks);
+    ``target_noise``: see ``rollout``, recorded in the file's ``env_args``."""
     from sims.collect import record_demos
     from sims.recorder import EpisodeWriter
 
+    if not (np.isfinite(target_noise) and target_noise >= 0):
+        raise ValueError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
     env = make_env(task, image_size)
-    writer = EpisodeWriter(out, env.env_args(), {"language_instruction": env.instruction, "task": env.task})
+    env_args = {**env.env_args(), "target_noise": float(target_noise)}
+    writer = EpisodeWriter(out, env_args, {"language_instruction": env.instruction, "task": env.task})
     try:
-        return record_demos(lambda k: rollout(env, k), writer, episodes, seed, keep_failures, max_attempts, progress,
-                            f"collect {task}")  # fmt: skip
+        return record_demos(lambda k: rollout(env, k, target_noise=target_noise), writer, episodes, seed,
+                            keep_failures, max_attempts, progress, f"collect {task}")  # fmt: skip
     finally:
         env.close()
 

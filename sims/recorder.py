@@ -46,7 +46,8 @@ def _write_demo(group: h5py.Group, ep: Episode) -> None:
 
 def _dataset(group: h5py.Group, key: str, value: np.ndarray) -> None:
     value = np.asarray(value)
-    if value.ndim >= 1 and value.size > 0:  # an empty array (an arm without fingers: gripper_states (T, 0)) is stored whole
+    # An empty array (gripper_states (T, 0) of an arm without fingers) is stored whole: HDF5 refuses empty chunks.
+    if value.ndim >= 1 and value.size > 0:
         chunks = (min(64, value.shape[0]), *value.shape[1:])
         group.create_dataset(key, data=value, chunks=chunks, compression="gzip", compression_opts=4, shuffle=True)
     else:

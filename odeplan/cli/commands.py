@@ -22,6 +22,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         frame_rate=args.frame_rate,
         seed=args.seed,
         keep_failures=args.keep_failures,
+        target_noise=args.target_noise,
         progress=not args.quiet,
     )
     print(

@@ -33,6 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-rate", type=rate_arg, default=20.0, help="[Hz]")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
+    p.add_argument(
+        "--target-noise",
+        type=float,
+        default=0.0,
+        help="benchmark tasks: std of noise on the executed targets (rad or m); clean targets recorded",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 

@@ -119,3 +119,25 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
     summary = json.loads(report.read_text())
     assert summary["episodes"] == 1 and summary["faults"] == 0 and summary["limit_violations"] == 0
     assert summary["sim_seconds"] == pytest.approx(5.0) and summary["return_mean"] < 0  # Pusher's reward is a cost
+
+
+def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp_path):
+    from odeplan.data import EpisodeReader
+    from sims.collect import collect
+
+    for name, noise in (("clean", 0.0), ("noisy", 0.03)):
+        collect("gym:Pusher-v5", 1, tmp_path / f"{name}.hdf5", image_size=0, seed=5, progress=False,
+                target_noise=noise)  # fmt: skip
+    clean, noisy = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in ("clean", "noisy"))
+    assert noisy.env_args["target_noise"] == 0.03 and clean.env_args["target_noise"] == 0.0
+    a, b = clean.episode(0), noisy.episode(0)
+    assert a.seed == b.seed == 5
+    np.testing.assert_array_equal(a.obs["object_state"][0], b.obs["object_state"][0])  # the same start
+    executed_gap = np.abs(a.obs["joint_states"][1:20] - b.obs["joint_states"][1:20]).max()
+    assert 0.003 < executed_gap < 0.5  # the noise moved the arm off the clean path, within reason
+    # What is recorded is the expert's own target, not the noisy one executed: while the expert
+    # swings over the object (its first frames, a fixed joint-space path), both files hold
+    # the same targets although the arm went elsewhere.
+    np.testing.assert_allclose(a.actions[:7], b.actions[:7], atol=1e-9)
+    with pytest.raises(ValueError, match="benchmark tasks"):
+        collect("push", 1, tmp_path / "panda.hdf5", image_size=0, progress=False, target_noise=0.01)
