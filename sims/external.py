@@ -1,4 +1,5 @@
-"""Benchmarks the project did not write, behind one interface: Meta-World and Gymnasium's Pusher.
+"""Benchmarks the project did not write, behind one interface: Meta-World (its mocap, or its
+Sawyer torque-driven by the QP tracker) and Gymnasium's Pusher.
 
 An environment here (``sims.metaworld.MetaWorldEnv``, ``sims.pusher.PusherEnv``) keeps its
 own control, expert and success test; this module records its expert, drives it in
@@ -32,20 +33,24 @@ GYM_TASKS = ("Pusher-v5",)
 
 
 def is_external(task: str) -> bool:
-    return task.startswith(("metaworld:", GYM_PREFIX))
+    return task.startswith(("metaworld:", "metaworld-torque:", GYM_PREFIX))
+
+
+def has_camera(task: str) -> bool:
+    return task.startswith(("metaworld:", "metaworld-torque:"))
 
 
 def check_task(task: str) -> str:
     """``task`` itself if it names a benchmark environment; a clear error otherwise."""
-    if task.startswith("metaworld:"):
+    if task.startswith(("metaworld:", "metaworld-torque:")):
         from sims.metaworld import check_task as check_metaworld
 
-        check_metaworld(task)
+        check_metaworld("metaworld:" + task.split(":", 1)[1])
         return task
     if task.startswith(GYM_PREFIX) and task.removeprefix(GYM_PREFIX) in GYM_TASKS:
         return task
     raise UnknownTaskError(
-        f"unknown benchmark task {task!r}; expected metaworld:<task>-v3 or one of "
+        f"unknown benchmark task {task!r}; expected metaworld:<task>-v3, metaworld-torque:<task>-v3 or one of "
         f"{', '.join(GYM_PREFIX + t for t in GYM_TASKS)}"
     )
 
@@ -56,6 +61,10 @@ def make_env(task: str, image_size: int = 0) -> Any:
         from sims.metaworld import MetaWorldEnv
 
         return MetaWorldEnv(task, image_size=image_size)
+    if task.startswith("metaworld-torque:"):
+        from sims.metaworld_torque import TorqueSawyerEnv
+
+        return TorqueSawyerEnv(task, image_size=image_size)
     from sims.pusher import PusherEnv
 
     return PusherEnv(image_size=image_size)
@@ -195,7 +204,7 @@ def run(
         raise FileNotFoundError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
     obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)
     camera = obs_kind == "pixels" or bool(video)
-    if camera and not task.startswith("metaworld:"):
+    if camera and not has_camera(task):
         raise SimError(f"{task} has no camera here: it runs state models only, without --video")
     env = make_env(task, image_size=64 if camera else 0)
     try:

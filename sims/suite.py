@@ -18,8 +18,10 @@ from typing import Any
 SUITES = {
     "metaworld": ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "door-open-v3", "button-press-v3"),
     "gym": ("Pusher-v5",),
+    # Way (b): the tasks whose scripted policy still succeeds with the hand torque-driven.
+    "metaworld-torque": ("reach-v3", "drawer-open-v3"),
 }
-PREFIXES = {"metaworld": "metaworld:", "gym": "gym:"}
+PREFIXES = {"metaworld": "metaworld:", "gym": "gym:", "metaworld-torque": "metaworld-torque:"}
 
 
 def suite_tasks(suite: str, tasks: str | None) -> list[str]:

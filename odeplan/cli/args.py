@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
-TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3 or gym:Pusher-v5"
+TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3, metaworld-torque:<task>-v3 or gym:Pusher-v5"
 
 
 def task_name(text: str) -> str:

@@ -57,9 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
     p.add_argument(
         "--suite",
-        choices=("metaworld", "gym"),
+        choices=("metaworld", "gym", "metaworld-torque"),
         default="metaworld",
-        help="the benchmark: metaworld (six tasks) or gym (Pusher-v5)",
+        help="the benchmark: metaworld (six tasks), gym (Pusher-v5) or metaworld-torque (way (b))",
     )
     p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: all the suite's)")
     p.add_argument("--episodes", type=positive_int, default=50, help="suite: closed-loop episodes per policy")
