@@ -134,21 +134,26 @@ class MetaWorldEnv:
         return self.observe(), {"seed": seed}
 
     def _expert_goal(self, seed: int) -> Goal:
-        raw = self._reset_raw(seed)
+        self._reset_raw(seed)
         settle: int | None = None  # steps left once Meta-World reports success
         for _ in range(self.max_steps - 1):
-            raw, _, _, truncated, info = self.env.step(self.policy.get_action(raw))
-            self.steps += 1
-            if settle is None and info["success"]:
+            success, truncated = self._expert_step()
+            if settle is None and success:
                 settle = GOAL_SETTLE_STEPS
             elif settle is not None:
                 settle -= 1
             if settle == 0 or truncated:
                 break
-        self._raw = np.asarray(raw, dtype=np.float64)
         obs = self.observe()
         image = obs.pop("agentview_rgb", None)
         return Goal(image, obs, self.instruction)
+
+    def _expert_step(self) -> tuple[bool, bool]:
+        """One step of the scripted expert, its action sent as it is: (success, truncated)."""
+        raw, _, _, truncated, info = self.env.step(self.policy.get_action(self._raw))
+        self.steps += 1
+        self._raw = np.asarray(raw, dtype=np.float64)
+        return bool(info["success"]), bool(truncated)
 
     def step(self, target: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Follow ``target`` (hand position [m], gripper command) for one step of 12.5 ms.

@@ -32,9 +32,9 @@ import mujoco
 import numpy as np
 
 from controllers import Arm, ControllerError, QPTracker, TrackerConfig, TrackingTarget
-from sims.env import Goal, Renderer
+from sims.env import Renderer
 from sims.exceptions import InvalidActionError
-from sims.metaworld import CAMERA, GOAL_SETTLE_STEPS, MetaWorldEnv, check_task
+from sims.metaworld import CAMERA, MetaWorldEnv, check_task
 
 PREFIX = "metaworld-torque:"
 JOINTS = tuple(f"right_j{i}" for i in range(7))
@@ -118,20 +118,9 @@ class TorqueSawyerEnv(MetaWorldEnv):
         self._raw = np.asarray(self.env._get_obs(), dtype=np.float64)
         return self._raw
 
-    def _expert_goal(self, seed: int) -> Goal:
-        self._reset_raw(seed)
-        settle: int | None = None
-        for _ in range(self.max_steps - 1):
-            _, _, _, truncated, info = self.step(self.expert_target())
-            if settle is None and info["success"]:
-                settle = GOAL_SETTLE_STEPS
-            elif settle is not None:
-                settle -= 1
-            if settle == 0 or truncated:
-                break
-        obs = self.observe()
-        image = obs.pop("agentview_rgb", None)
-        return Goal(image, obs, self.instruction)
+    def _expert_step(self) -> tuple[bool, bool]:
+        _, _, success, truncated, _ = self.step(self.expert_target())
+        return success, truncated
 
     def step(self, target: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Track 7 joint targets [rad] and send the gripper command for one step (12.5 ms)."""

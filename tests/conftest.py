@@ -34,3 +34,29 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 @pytest.fixture()
 def slow_seeds(request: pytest.FixtureRequest) -> int:
     return int(request.config.getoption("--slow-seeds"))
+
+
+def train_tiny_checkpoint(data, root, head: str, steps: int = 20):
+    """``root/ck`` (world/, idm-<head>/, bc/) trained on ``data`` through the CLI, at a tiny size:
+    the chain a user runs after ``collect``, short enough for CI."""
+    from odeplan.cli import main
+
+    assert main(["train", "--data", str(data), "--out", str(root / "wm"), "--size", "ci", "--steps", str(steps),
+                 "--quiet"]) == 0  # fmt: skip
+    ck = root / "ck"
+    heads = {"world": root / "wm"}
+    for mode, folder in ((head, f"idm-{head}"), ("bc", "bc")):
+        heads[folder] = root / mode
+        assert main(["train-idm", "--world", str(root / "wm" / "checkpoint"), "--data", str(data), "--out",
+                     str(root / mode), "--mode", mode, "--steps", str(steps), "--quiet"]) == 0  # fmt: skip
+    for folder, run in heads.items():
+        (ck / folder).mkdir(parents=True)
+        for name in ("config.json", "model.safetensors"):
+            (ck / folder / name).write_bytes((run / "checkpoint" / name).read_bytes())
+    return ck
+
+
+@pytest.fixture()
+def tiny_checkpoint():
+    """``train_tiny_checkpoint`` for tests that run the whole chain."""
+    return train_tiny_checkpoint

@@ -104,7 +104,7 @@ def test_closed_loop_never_raises_on_a_faulty_driver(fail):
     assert result.fault_messages[0]
 
 
-def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
+def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpoint):
     from odeplan.cli import main
     from odeplan.data import EpisodeReader
 
@@ -115,19 +115,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
     assert len(reader) == 4 and reader.env_args["action_layout"] == ACTION_LAYOUT and reader.fps == 80.0
     episode = reader.episode(0)
     assert episode.success and episode.actions.shape == (len(episode), 4) and "ee_pos" in episode.goal
-    assert main(["train", "--data", str(data), "--out", str(tmp_path / "wm"), "--size", "ci", "--steps", "20",
-                 "--quiet"]) == 0  # fmt: skip
-    ck = tmp_path / "ck"
-    for mode, folder in (("sequential", "idm-sequential"), ("bc", "bc")):
-        out = tmp_path / mode
-        assert main(["train-idm", "--world", str(tmp_path / "wm" / "checkpoint"), "--data", str(data), "--out",
-                     str(out), "--mode", mode, "--steps", "20", "--quiet"]) == 0  # fmt: skip
-        (ck / folder).mkdir(parents=True)
-        for name in ("config.json", "model.safetensors"):
-            (ck / folder / name).write_bytes((out / "checkpoint" / name).read_bytes())
-    (ck / "world").mkdir()
-    for name in ("config.json", "model.safetensors"):
-        (ck / "world" / name).write_bytes((tmp_path / "wm" / "checkpoint" / name).read_bytes())
+    ck = tiny_checkpoint(data, tmp_path, "sequential", steps=20)
     report = tmp_path / "run.json"
     argv = ["run", "--task", "metaworld:reach-v3", "--checkpoint", str(ck), "--episodes", "1", "--seed", "1000"]
     assert main([*argv, "--json", str(report), "--quiet"]) == 0

@@ -84,7 +84,7 @@ def test_task_names_and_what_pusher_cannot_do(tmp_path):
         run("gym:Pusher-v5", "expert", episodes=1, video=str(tmp_path / "v.mp4"), progress=False)
 
 
-def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
+def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpoint):
     """The CLI chain on Pusher: demonstrations (an arm without fingers), a world model, heads, a run."""
     import json
 
@@ -100,19 +100,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path):
     assert len(reader) == 2 and reader.env_args["action_layout"] == ACTION_LAYOUT and reader.fps == 20.0
     assert episode.success and episode.actions.shape == (EPISODE_FRAMES + 1, 7)
     assert episode.obs["gripper_states"].shape == (EPISODE_FRAMES + 1, 0)
-    assert main(["train", "--data", str(data), "--out", str(tmp_path / "wm"), "--size", "ci", "--steps", "10",
-                 "--quiet"]) == 0  # fmt: skip
-    ck = tmp_path / "ck"
-    for mode, folder in (("velocity", "idm-velocity"), ("bc", "bc")):
-        out = tmp_path / mode
-        assert main(["train-idm", "--world", str(tmp_path / "wm" / "checkpoint"), "--data", str(data), "--out",
-                     str(out), "--mode", mode, "--steps", "10", "--quiet"]) == 0  # fmt: skip
-        (ck / folder).mkdir(parents=True)
-        for name in ("config.json", "model.safetensors"):
-            (ck / folder / name).write_bytes((out / "checkpoint" / name).read_bytes())
-    (ck / "world").mkdir()
-    for name in ("config.json", "model.safetensors"):
-        (ck / "world" / name).write_bytes((tmp_path / "wm" / "checkpoint" / name).read_bytes())
+    ck = tiny_checkpoint(data, tmp_path, "velocity", steps=10)
     report = tmp_path / "run.json"
     argv = ["run", "--task", "gym:Pusher-v5", "--checkpoint", str(ck), "--mode", "velocity", "--episodes", "1"]
     assert main([*argv, "--json", str(report), "--quiet"]) == 0
