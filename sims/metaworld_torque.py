@@ -17,10 +17,13 @@ torques are applied during its five physics steps.
   orientation held as Meta-World's reset left it), its gripper command passed on.
 
 Where it works and where it does not: the scripted policies were written for a hand
-that follows the mocap within a step. Reach and drawer-open work torque-driven; on push,
-pick-place, button-press and door-open the policies close the gripper on their own
-schedule while the torque-driven hand is still on its way down, and the fingers land on
-the object and stall the hand.
+that follows the mocap within a step. Reach and drawer-open work torque-driven. Push and
+pick-place do not: the policies close the gripper on a schedule made for the mocap hand
+(here closing waits until the lagging hand has caught up, so the fingers grasp the puck
+instead of landing on it), and then the hand stops 6.3 cm above the table with
+``right_j1`` at its upper limit on the IK branch that starts from Meta-World's reset
+posture, while the policy waits for 4 cm before it moves to the goal (the mocap hand,
+which the weld pulls, gets to 5.5 cm).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ ACTION_LAYOUT = {"dim": 8, "relative_to": "joint_states", "relative_dims": 7}
 LEAD_STEPS = 4  # the expert's hand target leads by this many of its commanded steps
 HAND_SITE = "odeplan_hand"
 IK_MARGIN = 0.05  # [rad] inside each joint range
+CATCH_UP = 0.015  # [m] the hand this close to its target before the gripper may close
 
 
 def is_torque_task(task: str) -> bool:
@@ -75,6 +79,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
         self.hand = model.body("hand").id
         self.scratch = mujoco.MjData(model)  # forward kinematics for the expert's IK
         self.driving = False
+        self.closing = False
         self.q_target = np.zeros(7)
         self.hand_rotation = np.eye(3)
         self.qp_status: Counter[str] = Counter()
@@ -114,6 +119,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
         self.hand_rotation = d.xmat[self.hand].reshape(3, 3).copy()
         self.tracker.reset()
         self.qp_status, self.limit_violations = Counter(), 0
+        self.closing = False
         self.driving = True
         self._raw = np.asarray(self.env._get_obs(), dtype=np.float64)
         return self._raw
@@ -163,7 +169,19 @@ class TorqueSawyerEnv(MetaWorldEnv):
         env = self.env
         hand = np.clip(self.data.xpos[self.hand] + a[:3] * env.action_scale * LEAD_STEPS, env.mocap_low,
                        env.mocap_high)  # fmt: skip
-        return np.concatenate([self.joint_target(hand, self.q_target), a[3:4]])
+        q = self.joint_target(hand, self.q_target)
+        return np.concatenate([q, [self._gripper(a[3], hand)]])
+
+    def _gripper(self, command: float, hand_target: np.ndarray) -> float:
+        """The policy's gripper command, except that closing waits until the hand has caught up
+        with where the policy sends it (the policies close on a schedule made for a mocap hand,
+        which is there at once; the torque-driven hand lags, and fingers closed early land on
+        the object). Once closed it stays so until the policy opens."""
+        if command <= 0:
+            self.closing = False
+        elif not self.closing:
+            self.closing = float(np.linalg.norm(hand_target - self.data.xpos[self.hand])) < CATCH_UP
+        return float(command) if self.closing else -1.0
 
     def target_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.concatenate([self.arm.q_min, [-1.0]]), np.concatenate([self.arm.q_max, [1.0]])

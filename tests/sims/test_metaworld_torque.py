@@ -58,3 +58,14 @@ def test_torque_task_names():
     assert check_task("metaworld-torque:drawer-open-v3") == "metaworld-torque:drawer-open-v3"
     with pytest.raises(UnknownTaskError, match="pushh"):
         check_task("metaworld-torque:pushh-v3")
+
+
+def test_the_gripper_closes_only_once_the_hand_has_caught_up(reach):
+    reach.reset(1000)
+    hand = reach.data.xpos[reach.hand].copy()
+    far, near = hand + np.array([0.0, 0.0, -0.05]), hand + np.array([0.0, 0.0, -0.005])
+    assert reach._gripper(0.6, far) == -1.0  # still on its way: kept open
+    assert reach._gripper(0.6, near) == 0.6  # caught up: closes
+    assert reach._gripper(0.6, far) == 0.6  # and stays closed while the hand moves on
+    assert reach._gripper(-1.0, far) == -1.0  # the policy opens
+    assert reach._gripper(0.6, far) == -1.0
