@@ -42,7 +42,7 @@ def suite_tasks(suite: str, tasks: str | None) -> list[str]:
 
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
-    world_steps: int | None = None, head_steps: int | None = None,
+    world_steps: int | None = None, head_steps: int | None = None, target_noise: float = 0.0,
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes)."""
@@ -50,7 +50,7 @@ def prepare(
 
     data = folder / "demos.hdf5"
     folder.mkdir(parents=True, exist_ok=True)
-    collect(task, demos, data, image_size=0, progress=progress)
+    collect(task, demos, data, image_size=0, progress=progress, target_noise=target_noise)
     return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps)
 
 
@@ -83,6 +83,7 @@ def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
     world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
+    target_noise: float = 0.0,
 ) -> dict[str, Any]:  # fmt: skip
     """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means.
 
@@ -94,11 +95,13 @@ def bench_suite(
 
     root = Path(root)
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
+    if prepare_size is not None:
+        result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise}
     for task in suite_tasks(suite, tasks):
         folder = root / task.split(":", 1)[1]
         ck = folder / "ck"
         if prepare_size is not None:
-            ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps)
+            ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise)
         if not (ck / "world").exists():
             raise FileNotFoundError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}

@@ -48,6 +48,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
         demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
+        target_noise=args.target_noise,
     )  # fmt: skip
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]

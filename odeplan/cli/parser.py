@@ -71,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="suite: make missing checkpoints (collect, train, train-idm) at this size",
     )
     p.add_argument("--demos", type=positive_int, default=200, help="suite --prepare: demonstrations per task")
+    p.add_argument(
+        "--target-noise",
+        type=float,
+        default=0.0,
+        help="suite --prepare: collect --target-noise (std of the noise on executed targets)",
+    )
     p.add_argument("--multitask", action="store_true", help="suite: also one model trained on all the tasks")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     p.add_argument("--quiet", action="store_true")

@@ -129,3 +129,16 @@ def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp
     np.testing.assert_allclose(a.actions[:7], b.actions[:7], atol=1e-9)
     with pytest.raises(ValueError, match="benchmark tasks"):
         collect("push", 1, tmp_path / "panda.hdf5", image_size=0, progress=False, target_noise=0.01)
+
+
+def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(tmp_path):
+    from odeplan.data import EpisodeReader
+    from sims.suite import bench_suite
+
+    result = bench_suite("gym", None, tmp_path, episodes=1, mode="sequential", prepare_size="ci", demos=2,
+                         progress=False, world_steps=10, head_steps=10, target_noise=0.03)  # fmt: skip
+    row = result["tasks"]["gym:Pusher-v5"]
+    assert row["expert"] == 1.0 and row["faults"] == 0
+    assert all(row[f"{p}_return"] < 0 for p in ("planner", "bc", "expert"))  # Pusher's return is a cost
+    assert result["prepare"]["target_noise"] == 0.03
+    assert EpisodeReader(tmp_path / "Pusher-v5" / "demos.hdf5").env_args["target_noise"] == 0.03
