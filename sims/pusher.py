@@ -49,6 +49,11 @@ TIP_SITE = "fingertip"
 # Pusher's MJCF gives no velocity limits; the tracker needs some. 3 rad/s leaves the arm
 # faster than the expert ever asks for while bounding what a learnt target can demand.
 VELOCITY_LIMITS = np.full(7, 3.0)
+# Decelerations [rad/s²] the tracker plans with near the joint ranges: what ±2 Nm can give,
+# halved. The shoulder carries the whole arm (up to 0.95 kg m² about the pan axis over the
+# demonstrations: 2.1 rad/s² at full torque); with the tracker's default 5 rad/s² its QP
+# became infeasible near the pan joint's range and the fallback let the joint pass it.
+BRAKING = (1.0, 1.5, 5.0, 5.0, 10.0, 10.0, 10.0)
 FRAME_STEPS = 5  # physics steps (10 ms) per observation, as Pusher-v5's frame skip
 EPISODE_FRAMES = 100  # 5 s, Pusher-v5's episode length
 SUCCESS_RADIUS = 0.05  # [m] object to goal at the end of the episode
@@ -211,7 +216,7 @@ class PusherEnv:
         self.model, self.data = env.model, env.data
         self.arm = Arm(self.model, JOINTS, ACTUATORS, VELOCITY_LIMITS, site=TIP_SITE)
         self.dt = float(self.model.opt.timestep)
-        self.tracker = QPTracker(self.arm, TrackerConfig(dt=self.dt, kp=400.0, kd=40.0))
+        self.tracker = QPTracker(self.arm, TrackerConfig(dt=self.dt, kp=400.0, kd=40.0, braking=BRAKING))
         self.frame_rate = 1.0 / (self.dt * FRAME_STEPS)
         self.task = TASK
         self.image_size = 0

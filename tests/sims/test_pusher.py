@@ -47,6 +47,25 @@ def test_tracker_reaches_joint_targets_within_the_control_range_and_the_joint_ra
         pusher.step(np.zeros(8))
 
 
+def test_fast_swings_into_the_ends_of_the_ranges_stay_inside_them(pusher):
+    """Bang-bang targets beyond the ranges, switched every 0.5 s: the shoulder, which carries
+    the whole arm on ±2 Nm, must start braking early enough (with the tracker's default
+    decelerations its QP went infeasible and the fallback let joints pass their ranges)."""
+    rng = np.random.default_rng(0)
+    arm, steps, fallbacks, violations = pusher.arm, 0, 0, 0
+    for episode in range(6):
+        pusher.reset(episode)
+        for frame in range(EPISODE_FRAMES):
+            if frame % 10 == 0:
+                target = np.where(rng.random(7) < 0.5, arm.q_min - 1.0, arm.q_max + 1.0)
+            pusher.step(target)
+        steps += sum(pusher.qp_status.values())
+        fallbacks += sum(n for status, n in pusher.qp_status.items() if status.startswith("fallback"))
+        violations += pusher.limit_violations
+    assert violations == 0
+    assert fallbacks < 0.02 * steps
+
+
 def test_the_scripted_expert_pushes_the_object_to_the_goal(pusher):
     """Seeds from the closed-loop range; the expert is judged by Pusher's own 5 cm test at the end."""
     for seed in (1000, 1001):
