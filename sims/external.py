@@ -30,6 +30,7 @@ from sims.exceptions import SimError, UnknownTaskError
 
 GYM_PREFIX = "gym:"
 GYM_TASKS = ("Pusher-v5",)
+SHIPPED = {"gym:Pusher-v5": "pusher"}  # benchmark tasks with a checkpoint in odeplan/checkpoints/<name>-state
 
 
 def is_external(task: str) -> bool:
@@ -201,7 +202,13 @@ def run(
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy != "expert" and checkpoint is None:
-        raise FileNotFoundError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
+        if task not in SHIPPED:
+            raise FileNotFoundError(
+                f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)"
+            )
+        from sims.closed_loop import default_checkpoint
+
+        checkpoint = default_checkpoint(SHIPPED[task])
     obs_kind = "state" if policy == "expert" else checkpoint_obs(checkpoint)
     camera = obs_kind == "pixels" or bool(video)
     if camera and not has_camera(task):

@@ -38,3 +38,13 @@ def test_shipped_push_planner_succeeds_without_limit_violations_or_late_plans(mo
     assert result["mode"] == mode
     assert result["success_rate"] >= 0.5, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
+
+
+@pytest.mark.slow
+def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
+    """Gymnasium's Pusher-v5 from the shipped checkpoint (over 50 seeds the planner got 0.86,
+    behaviour cloning 0.60; on these 8 seeds 7 and 6)."""
+    result = run("gym:Pusher-v5", "planner", episodes=8, seed=1000, mode="sequential", progress=False)
+    assert result["checkpoint"].endswith("pusher-state") and result["return_mean"] < 0
+    assert result["success_rate"] >= 0.75, [e["success"] for e in result["episodes_detail"]]
+    _clean(result)
