@@ -28,22 +28,23 @@ import numpy as np
 from sims.env import Goal
 from sims.exceptions import SimError, UnknownTaskError
 
+METAWORLD_PREFIXES = ("metaworld:", "metaworld-torque:")  # by its mocap; torque-driven (way (b))
 GYM_PREFIX = "gym:"
 GYM_TASKS = ("Pusher-v5",)
 SHIPPED = {"gym:Pusher-v5": "pusher"}  # benchmark tasks with a checkpoint in odeplan/checkpoints/<name>-state
 
 
 def is_external(task: str) -> bool:
-    return task.startswith(("metaworld:", "metaworld-torque:", GYM_PREFIX))
+    return task.startswith((*METAWORLD_PREFIXES, GYM_PREFIX))
 
 
 def has_camera(task: str) -> bool:
-    return task.startswith(("metaworld:", "metaworld-torque:"))
+    return task.startswith(METAWORLD_PREFIXES)
 
 
 def check_task(task: str) -> str:
     """``task`` itself if it names a benchmark environment; a clear error otherwise."""
-    if task.startswith(("metaworld:", "metaworld-torque:")):
+    if task.startswith(METAWORLD_PREFIXES):
         from sims.metaworld import check_task as check_metaworld
 
         check_metaworld("metaworld:" + task.split(":", 1)[1])
