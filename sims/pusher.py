@@ -226,7 +226,6 @@ class PusherEnv:
         self.episode_return = 0.0
         self.qp_status: Counter[str] = Counter()
         self.limit_violations = 0
-        self.tracking_errors: list[float] = []
         self.expert = PusherExpert(self.model, self.arm)
         self._obs = self.observe()
 
@@ -246,7 +245,6 @@ class PusherEnv:
         self.episode_return = 0.0
         self.qp_status = Counter()
         self.limit_violations = 0
-        self.tracking_errors = []
         self._obs = self.observe()
         self.expert.reset(self._obs, seed)
         return self._obs
@@ -288,7 +286,6 @@ class PusherEnv:
             except ControllerError as err:
                 cmd = self.tracker.fallback(state, f"tracker: {err}")
             self.qp_status[cmd.status] += 1
-            self.tracking_errors.append(float(np.max(np.abs(target - state.q))))
             self.limit_violations += int(np.any(state.q < lo) or np.any(state.q > hi))
             reward = float(self.env.step(np.clip(cmd.torques, -self.arm.tau_max, self.arm.tau_max))[1])
         self.frames += 1
