@@ -11,12 +11,16 @@ with the torques given by the rigid-body dynamics τ = M(q) q̈ + h(q, q̇)::
 The gripper, a single force-driven opening, is a clipped PD law beside the QP.
 A solver failure or an infeasible QP never raises: the command falls back to
 gravity compensation with damping, clipped to the torque limits, and says so in
-its status. Malformed input (a target of the wrong shape, NaN) raises
-``InputError``, since that is a bug in the caller, not a state of the robot.
+its status. So does a non-finite state (a simulation that diverged): its fallback
+holds zero torque. No command ever carries a non-finite value, the gripper force
+included. Malformed input (a target of the wrong shape, NaN) raises
+``InputError`` when validated, since that is a bug in the caller, not a state of
+the robot; unvalidated, a non-finite gripper opening gives zero gripper force.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -181,7 +185,10 @@ class QPTracker:
         return stack(n, objectives, constraints)
 
     def gripper_force(self, state: ArmState, opening: float | None) -> float:
+        """PD force [N] toward ``opening`` [m]; zero without a gripper, an opening, or finite values."""
         if opening is None or self.arm.gripper is None:
+            return 0.0
+        if not (math.isfinite(opening) and math.isfinite(state.gripper) and math.isfinite(state.gripper_vel)):
             return 0.0
         c = self.config
         target = min(max(float(opening), 0.0), self.arm.gripper.max_opening)
@@ -189,10 +196,13 @@ class QPTracker:
         return min(max(f, -self.arm.gripper_force), self.arm.gripper_force)
 
     def fallback(self, state: ArmState, reason: str, gripper_force: float = 0.0) -> Command:
-        """Gravity compensation with damping, clipped to the torque limits."""
+        """Gravity compensation with damping, clipped to the torque limits; zero torques (and
+        gripper force) where the state is not finite."""
         tau = state.bias - self.config.fallback_damping * state.qd
         if not np.all(np.isfinite(tau)):
             tau = np.zeros(self.arm.n)
+        if not math.isfinite(gripper_force):
+            gripper_force = 0.0
         tau = np.clip(tau, -self.arm.tau_max, self.arm.tau_max)
         nan = np.full(self.arm.n, np.nan)
         return Command(tau, gripper_force, f"fallback: {reason}", 0, 0.0, nan)
@@ -206,6 +216,8 @@ class QPTracker:
         if validate:
             self.arm.check_state(state)
             self.check_target(target)
+        if not (is_finite(state.q) and is_finite(state.qd) and is_finite(state.bias)):
+            return self.fallback(state, "non-finite state (a diverged simulation?)")
         grip = self.gripper_force(state, target.gripper)
         if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:
             solution = self._fused.solve(state, self.reference_acceleration(state, target), self.config.dt)

@@ -26,17 +26,16 @@ from odeplan.planner import Planner, PlannerConfig
 from odeplan.ptflow import ModelConfig, PTFlow
 from odeplan.world import ODEWorld
 
-STATE_DIM = 18  # joint positions, fingers, gripper position, object state of the Panda tasks
 HORIZON_S = 2.5
 FRAME_S = 0.05
 
 
-def _world(obs: str, latent: int, objective: str = "first_order") -> ODEWorld:
+def _world(obs: str, latent: int, state_dim: int, objective: str = "first_order") -> ODEWorld:
     backbone: Any
     if obs == "pixels":
         backbone = ConvBackbone(ConvConfig(image_size=64)).eval()
     else:
-        backbone = StateBackbone([f"x{i}" for i in range(1)], np.zeros(STATE_DIM), np.ones(STATE_DIM))
+        backbone = StateBackbone([f"x{i}" for i in range(1)], np.zeros(state_dim), np.ones(state_dim))
     model = PTFlow(ModelConfig(tokens=backbone.tokens, latent_dim=latent)).eval()
     return ODEWorld(model, backbone, HORIZON_S, objective=objective, frame_tau=FRAME_S / HORIZON_S)
 
@@ -55,7 +54,7 @@ def _planner(world: ODEWorld, steps: int, mode: str = "sequential") -> Planner:
     return Planner(world, InverseDynamics(config, in_dim, stats).eval(), PlannerConfig(step=horizon_tau / steps))
 
 
-def _observation(obs: str, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def _observation(obs: str, batch: int, rng: np.random.Generator, state_dim: int) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {
         "joint_states": rng.normal(size=(batch, 7)),
         "gripper_states": rng.normal(size=(batch, 2)),
@@ -63,15 +62,16 @@ def _observation(obs: str, batch: int, rng: np.random.Generator) -> dict[str, np
     if obs == "pixels":
         out["agentview_rgb"] = rng.integers(0, 255, (batch, 64, 64, 3), dtype=np.uint8)
     else:
-        out["x0"] = rng.normal(size=(batch, STATE_DIM)).astype(np.float32)
+        out["x0"] = rng.normal(size=(batch, state_dim)).astype(np.float32)
     return out
 
 
 def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: bool = False) -> dict[str, float]:
     """Median and p99 [ms] of each stage over ``repeats`` plans."""
     rng = np.random.default_rng(0)
-    observation = _observation(obs, batch, rng)
-    goal = _observation(obs, batch, rng)
+    state_dim = int(planner.world.backbone.tokens[1])
+    observation = _observation(obs, batch, rng, state_dim)
+    goal = _observation(obs, batch, rng, state_dim)
     planner.config = dataclasses.replace(planner.config, decode=decode)
     stages: dict[str, list[float]] = {}
     for k in range(repeats + 3):
@@ -97,10 +97,12 @@ def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: b
 def bench_replan(
     latents: tuple[int, ...] = (32, 64, 128), solver_steps: tuple[int, ...] = (1, 2, 5),
     batches: tuple[int, ...] = (1, 64), obs_kinds: tuple[str, ...] = ("pixels", "state"), repeats: int = 50,
-    progress: bool = True,
+    progress: bool = True, state_dim: int = 16,
 ) -> dict[str, Any]:  # fmt: skip
     """Rows of figures per (obs, latent, steps, batch) and the headline keys at the default size
-    (pixels, latent 64, 2 RK4 steps over the 0.25 horizon as the shipped heads plan, batch 1)."""
+    (pixels, latent 64, 2 RK4 steps over the 0.25 horizon as the shipped heads plan, batch 1).
+    ``state_dim``: the size of the state observation of the state rows (the command line
+    passes the one of the checkpoint it runs in closed loop)."""
     from tqdm import tqdm
 
     threads = torch.get_num_threads()
@@ -110,7 +112,7 @@ def bench_replan(
         grid = [(o, d, n, b) for o in obs_kinds for d in latents for n in solver_steps for b in batches]
         for obs, latent, steps, batch in tqdm(grid, desc="bench replan", disable=not progress):
             torch.manual_seed(0)
-            world = _world(obs, latent)
+            world = _world(obs, latent, state_dim)
             ode = time_planner(_planner(world, steps), obs, batch, repeats if batch == 1 else max(5, repeats // 5))
             discrete_world = ODEWorld(world.model, world.backbone, HORIZON_S, objective="discrete",
                                       frame_tau=FRAME_S / HORIZON_S)  # fmt: skip

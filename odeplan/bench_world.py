@@ -38,8 +38,8 @@ from odeplan.evaluate import (
     reconstruction_error,
     rollout_ms,
 )
-from odeplan.ptflow import LossConfig, ModelConfig
-from odeplan.train import TrainConfig, Trainer, sampler_for, state_episodes
+from odeplan.ptflow import LossConfig
+from odeplan.train import Trainer, sampler_for, size_preset, state_episodes
 from odeplan.world import ODEWorld
 
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
@@ -49,13 +49,6 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "consistency": ({}, {"objective": "consistency", "ahead": 4}),
     "no_stopgrad": ({}, {"stop_gradient": False}),
 }
-
-SIZES = {
-    # latent_dim, depth, velocity_hidden, steps, batch_episodes, warmup
-    "ci": (32, 1, 128, 600, 16, 60),
-    "default": (64, 2, 256, 6000, 16, 500),
-}
-
 
 def _train(
     name: str,
@@ -70,9 +63,9 @@ def _train(
     progress: bool,
     lr: float,
 ) -> ODEWorld:
-    latent, depth, hidden, steps, batch, warmup = SIZES[size]
-    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed, lr=lr)
-    model = ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden, **model_kw)
+    preset = size_preset(size)
+    config = preset.train_config(seed=seed, lr=lr)
+    model = preset.model_config(backbone.tokens, **model_kw)
     trainer = Trainer(
         model,
         LossConfig(**loss_kw),
@@ -173,7 +166,5 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     result.update(backward_error(worlds["odeworld"], test_eps, frames=test_frames))
     result["rollout64_ms"] = rollout_ms(worlds["odeworld"], backbone.tokens)
     result["run_folder"] = str(folder)
-    result["train_config"] = dataclasses.asdict(
-        TrainConfig(steps=SIZES[size][3], warmup=min(SIZES[size][5], SIZES[size][3] // 10), lr=lr)
-    )
+    result["train_config"] = dataclasses.asdict(size_preset(size).train_config(lr=lr))
     return result

@@ -13,7 +13,7 @@
     data/demo_<i>/states      (T, nq + nv) MuJoCo qpos and qvel, optional
     data/demo_<i>/goal/<key>  the goal observation, optional
 
-Writing (``sims.recorder.EpisodeWriter``) is crash-safe: every finished episode goes to its own part file
+Writing (``odeplan.episode_writer.EpisodeWriter``) is crash-safe: every finished episode goes to its own part file
 (temporary name, then rename) under ``<out>.parts/``; ``EpisodeWriter.close``
 merges the existing file and the parts into ``<out>.tmp`` and renames it over
 ``<out>``. An interrupted run therefore keeps every finished episode, and a
@@ -36,6 +36,7 @@ import numpy as np
 from odeplan.exceptions import EpisodeFileError
 
 FORMAT_VERSION = 1
+IMAGE_KEY = "agentview_rgb"  # the camera frames of the LIBERO layout
 DEFAULT_FPS = 20.0
 
 
@@ -168,3 +169,14 @@ def _json_attr(group: h5py.Group, key: str) -> dict[str, Any]:
     except (ValueError, TypeError) as err:
         raise EpisodeFileError(f"data attribute {key!r} is not valid JSON: {err}") from None
     return value if isinstance(value, dict) else {}
+
+
+def episode_frames(path: str | os.PathLike[str], key: str = IMAGE_KEY) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The frames (T, H, W, 3) and timestamps (T,) of every episode of a demonstration file."""
+    frames, stamps = [], []
+    for ep in EpisodeReader(path).episodes():
+        if key not in ep.obs:
+            raise EpisodeFileError(f"{path} has no {key!r} observations; collect with --image-size 64")
+        frames.append(ep.obs[key])
+        stamps.append(ep.timestamps)
+    return frames, stamps

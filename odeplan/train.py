@@ -67,6 +67,41 @@ class TrainConfig:
             raise UsageError("lr and clip must be positive")
 
 
+@dataclass(frozen=True)
+class SizePreset:
+    """A model and training budget by name (``--size``): latent_dim, depth and velocity_hidden
+    of the networks; steps, batch_episodes and warmup of training (warm-up capped at a tenth
+    of the steps)."""
+
+    latent_dim: int
+    depth: int
+    velocity_hidden: int
+    steps: int
+    batch_episodes: int
+    warmup: int
+
+    def train_config(self, steps: int | None = None, **kw: Any) -> TrainConfig:
+        """The training config of this preset (``steps`` overrides its own)."""
+        steps = steps or self.steps
+        return TrainConfig(steps=steps, batch_episodes=self.batch_episodes, warmup=min(self.warmup, steps // 10), **kw)
+
+    def model_config(self, tokens: tuple[int, int], **kw: Any) -> ModelConfig:
+        return ModelConfig(tokens=tokens, latent_dim=self.latent_dim, depth=self.depth,
+                           velocity_hidden=self.velocity_hidden, **kw)  # fmt: skip
+
+
+SIZES = {
+    "ci": SizePreset(latent_dim=32, depth=1, velocity_hidden=128, steps=600, batch_episodes=16, warmup=60),
+    "default": SizePreset(latent_dim=64, depth=2, velocity_hidden=256, steps=6000, batch_episodes=16, warmup=500),
+}
+
+
+def size_preset(size: str) -> SizePreset:
+    if size not in SIZES:
+        raise UsageError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    return SIZES[size]
+
+
 def sampler_for(config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray]) -> TargetSampler:
     """The target sampler that ``config`` describes (horizon, τ range, windows per episode)."""
     return TargetSampler(
@@ -259,14 +294,10 @@ def train_world_model(
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0)."""
-    from odeplan.bench_world import SIZES
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
-    if size not in SIZES:
-        raise UsageError(f"size must be one of {sorted(SIZES)}, got {size!r}")
-    latent, depth, hidden, default_steps, batch, warmup = SIZES[size]
-    steps = steps or default_steps
+    preset = size_preset(size)
     frames: list[np.ndarray] | None = None
     backbone: Any
     if obs == "pixels":
@@ -282,9 +313,9 @@ def train_world_model(
     held_out = max(1, len(episodes) // 10)
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
-    config = TrainConfig(steps=steps, batch_episodes=batch, warmup=min(warmup, steps // 10), seed=seed, lr=lr)
+    config = preset.train_config(steps, seed=seed, lr=lr)
     trainer = Trainer(
-        ModelConfig(tokens=backbone.tokens, latent_dim=latent, depth=depth, velocity_hidden=hidden),
+        preset.model_config(backbone.tokens),
         LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity),
         config,
         backbone,

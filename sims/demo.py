@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sims.closed_loop import run
+from sims.runs import run
 
 
 def run_demo(

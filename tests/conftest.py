@@ -7,8 +7,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import pytest
 
-from sims import scene
-from sims.robot import HOME, panda_arm
+from sims.panda import scene
+from sims.panda.robot import HOME, panda_arm
 
 
 @pytest.fixture(scope="session")

@@ -8,14 +8,18 @@ pretrained weights that cannot be had here). Frozen while PT-Flow trains.
 
 from __future__ import annotations
 
+import hashlib
+
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
+from odeplan import checkpoint
 from odeplan.exceptions import UsageError
 
 
@@ -117,3 +121,14 @@ def ssim(pred: np.ndarray, target: np.ndarray) -> float:
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
     return float(s.mean())
+
+
+def load_backbone(directory: str | Path) -> ConvBackbone:
+    config, weights, _ = checkpoint.load(directory, kind=checkpoint.BACKBONE_FORMAT)
+    net = ConvBackbone(ConvConfig(**config["backbone"]))
+    net.load_state_dict(weights)
+    return net.eval()
+
+
+def backbone_hash(directory: str | Path) -> str:
+    return hashlib.sha256((Path(directory) / "model.safetensors").read_bytes()).hexdigest()[:16]

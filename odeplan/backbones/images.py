@@ -18,22 +18,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from odeplan.backbones.conv import backbone_hash as conv_hash
+from odeplan.backbones.conv import load_backbone
 from odeplan.backbones.dinov2 import Dinov2Backbone, is_dinov2_dir
-from odeplan.data import EpisodeReader
+from odeplan.data import IMAGE_KEY, episode_frames
 from odeplan.exceptions import UsageError
-
-IMAGE_KEY = "agentview_rgb"
-
-
-def episode_frames(path: str | Path, key: str = IMAGE_KEY) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The frames (T, H, W, 3) and timestamps (T,) of every episode of a demonstration file."""
-    frames, stamps = [], []
-    for ep in EpisodeReader(path).episodes():
-        if key not in ep.obs:
-            raise UsageError(f"{path} has no {key!r} observations; collect with --image-size 64")
-        frames.append(ep.obs[key])
-        stamps.append(ep.timestamps)
-    return frames, stamps
 
 
 def backbone_kind(directory: str | Path) -> str:
@@ -55,8 +44,6 @@ def load_image_backbone(directory: str | Path, kind: str | None = None) -> Any:
     if kind == "dinov2":
         return Dinov2Backbone(directory)
     if kind == "conv":
-        from odeplan.backbones.train_conv import load_backbone
-
         return load_backbone(directory)
     raise UsageError(f"unknown image backbone kind {kind!r}; expected 'conv' or 'dinov2'")
 
@@ -64,8 +51,6 @@ def load_image_backbone(directory: str | Path, kind: str | None = None) -> Any:
 def backbone_hash(net: Any, directory: str | Path) -> str:
     if isinstance(net, Dinov2Backbone):
         return f"{net.hash}-g{net.grid}"
-    from odeplan.backbones.train_conv import backbone_hash as conv_hash
-
     return conv_hash(directory)
 
 

@@ -1,7 +1,7 @@
 """Training the convolutional backbone on episode frames.
 
 ``train_backbone`` fits the autoencoder on every frame of a demonstration file
-(AdamW, cosine decay, progress bar) and writes a checkpoint; ``load_backbone`` reads
+(AdamW, cosine decay, progress bar) and writes a checkpoint; ``conv.load_backbone`` reads
 it back. Encoding episodes with it (or with DINOv2) and caching the tokens is
 ``odeplan.backbones.images``.
 """
@@ -9,7 +9,6 @@ it back. Encoding episodes with it (or with DINOv2) and caching the tokens is
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from tqdm import tqdm
 
 from odeplan import checkpoint
 from odeplan.backbones.conv import ConvBackbone, ConvConfig, image_loss, psnr
-from odeplan.backbones.images import episode_frames
+from odeplan.data import episode_frames
 
 
 def train_backbone(
@@ -55,14 +54,3 @@ def train_backbone(
     checkpoint.save(out, {"backbone": dataclasses.asdict(config), "result": result}, net.state_dict(),
                     kind=checkpoint.BACKBONE_FORMAT)  # fmt: skip
     return result
-
-
-def load_backbone(directory: str | Path) -> ConvBackbone:
-    config, weights, _ = checkpoint.load(directory, kind=checkpoint.BACKBONE_FORMAT)
-    net = ConvBackbone(ConvConfig(**config["backbone"]))
-    net.load_state_dict(weights)
-    return net.eval()
-
-
-def backbone_hash(directory: str | Path) -> str:
-    return hashlib.sha256((Path(directory) / "model.safetensors").read_bytes()).hexdigest()[:16]

@@ -13,21 +13,15 @@ TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3, metaworld-torq
 
 
 def task_name(text: str) -> str:
-    """One of the project's tasks, a Meta-World task (``metaworld:<name>-v3``) or ``gym:Pusher-v5``."""
-    if text in TASK_CHOICES:
-        return text
-    if ":" in text:
-        from sims.exceptions import SimError
-        from sims.external import check_task
+    """A task of any suite: the project's (``push``), Meta-World's (``metaworld:<name>-v3``,
+    ``metaworld-torque:<name>-v3``) or Gymnasium's (``gym:Pusher-v5``)."""
+    from sims.exceptions import SimError
+    from sims.registry import check_task
 
-        try:
-            return check_task(text)
-        except SimError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-    raise argparse.ArgumentTypeError(
-        f"unknown task {text!r}; expected one of {', '.join(TASK_CHOICES)}, "
-        "metaworld:<task>-v3 (e.g. metaworld:push-v3) or gym:Pusher-v5"
-    )
+    try:
+        return check_task(text)
+    except SimError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def positive_int(text: str) -> int:

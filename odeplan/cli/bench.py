@@ -10,7 +10,7 @@ from odeplan.exceptions import UsageError
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from sims import bench
+    from sims.bench import foundation as bench
 
     if args.what == "world-model":
         return _bench_world(args)
@@ -42,7 +42,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _bench_suite(args: argparse.Namespace) -> int:
-    from sims.suite import bench_suite
+    from sims.bench.suite import bench_suite
 
     root = args.out or f"runs/{args.suite}"
     result = bench_suite(
@@ -66,12 +66,17 @@ def _bench_suite(args: argparse.Namespace) -> int:
 
 def _bench_replan(args: argparse.Namespace) -> int:
     from odeplan.bench_replan import bench_replan
-    from sims.closed_loop import run
+    from odeplan.world import ODEWorld
+    from sims.runs import default_checkpoint, run
 
     quick = args.size == "ci"
+    task = args.task or "push"
+    checkpoint = args.checkpoint or default_checkpoint(task)
+    world = ODEWorld.load(Path(checkpoint) / "world")
+    state_dim = int(world.backbone.tokens[1]) if world.backbone.tokens[0] == 1 else 16
     result = bench_replan(
         latents=(64,) if quick else (32, 64, 128), solver_steps=(1, 2) if quick else (1, 2, 5),
-        repeats=10 if quick else 50, progress=not args.quiet,
+        repeats=10 if quick else 50, progress=not args.quiet, state_dim=state_dim,
     )  # fmt: skip
     rows = [
         [r["obs"], r["latent_dim"], r["solver_steps"], r["batch"], r["encode_ms_p50"], r["integrate_ms_p50"],
@@ -84,8 +89,7 @@ def _bench_replan(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    loop = run(args.task or "push", "planner", episodes=2 if quick else 5, checkpoint=args.checkpoint,
-               progress=not args.quiet)  # fmt: skip
+    loop = run(task, "planner", episodes=2 if quick else 5, checkpoint=checkpoint, progress=not args.quiet)
     result["realtime_factor"] = loop["realtime_factor"]
     result["closed_loop"] = {k: v for k, v in loop.items() if k != "episodes_detail"}
     print(f"closed loop ({loop['obs']} planner, {loop['task']}): real-time factor {loop['realtime_factor']:.2f}, "
@@ -101,7 +105,7 @@ def _bench_world(args: argparse.Namespace) -> int:
     if args.backbone and data is None:
         raise UsageError("bench world-model --backbone needs --data: the frames the backbone encodes")
     if data is None:  # collect Push demonstrations first
-        from sims.collect import collect
+        from sims.runs import collect
 
         episodes = {"ci": 40, "default": 100}[args.size]
         data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")

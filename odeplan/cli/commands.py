@@ -12,7 +12,7 @@ from odeplan.exceptions import UsageError
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from sims.collect import collect
+    from sims.runs import collect
 
     summary = collect(
         args.task,
@@ -53,8 +53,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_train_backbone(args: argparse.Namespace) -> int:
     from odeplan.backbones.conv import ConvConfig
-    from odeplan.backbones.images import episode_frames
     from odeplan.backbones.train_conv import train_backbone
+    from odeplan.data import episode_frames
 
     size = int(episode_frames(args.data)[0][0].shape[1])
     result = train_backbone(
@@ -116,7 +116,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     pixels = not isinstance(world.backbone, StateBackbone)
     frames: list[Any] = []
     if pixels:
-        from odeplan.backbones.images import episode_frames, pixel_episodes
+        from odeplan.backbones.images import pixel_episodes
+        from odeplan.data import episode_frames
 
         _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint))
         if world.backbone.has_decoder:
@@ -173,7 +174,7 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from sims.closed_loop import run
+    from sims.runs import run
 
     summary = run(
         args.task, args.policy, args.episodes, args.seed, args.checkpoint, args.mode, args.video,

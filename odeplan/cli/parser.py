@@ -30,14 +30,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=positive_int, default=200, help="episodes the file should hold")
     p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
     p.add_argument("--image-size", type=image_size_arg, default=64)
-    p.add_argument("--frame-rate", type=rate_arg, default=20.0, help="[Hz]")
+    p.add_argument("--frame-rate", type=rate_arg, default=None, help="[Hz] Panda tasks (20); others record at their own")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
     p.add_argument(
         "--target-noise",
         type=float,
         default=0.0,
-        help="benchmark tasks: std of noise on the executed targets (rad or m); clean targets recorded",
+        help="std of noise on the executed targets' positions (rad or m), held per frame; clean targets recorded",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
@@ -184,6 +184,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; finished work was kept", file=sys.stderr)
         return 130
-    except (OdeplanError, UsageError, ValueError, KeyError, OSError) as err:
+    except Exception as err:
+        if not _user_error(err):
+            raise
         print(f"odeplan {args.command}: error: {err}", file=sys.stderr)
         return 2
+
+
+def _user_error(err: Exception) -> bool:
+    """An error a user's input caused (printed as one line), rather than a bug (a traceback)."""
+    roots: list[type[Exception]] = [OdeplanError, UsageError, ValueError, KeyError, OSError]
+    for module, name in (("sims.exceptions", "SimError"), ("controllers.exceptions", "ControllerError")):
+        loaded = sys.modules.get(module)  # a package the command imported, lazily
+        if loaded is not None:
+            roots.append(getattr(loaded, name))
+    return isinstance(err, tuple(roots))

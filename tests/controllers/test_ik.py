@@ -7,7 +7,7 @@ import pytest
 
 from controllers import DiffIK, IKConfig, InputError, PoseTarget
 from controllers.ik import orientation_error
-from sims.robot import HOME, down_with_yaw
+from sims.panda.robot import HOME, down_with_yaw
 
 
 @pytest.mark.parametrize("goal", [(0.5, 0.2, 0.2), (0.35, -0.25, 0.1), (0.6, 0.0, 0.35)])

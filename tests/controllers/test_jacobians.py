@@ -7,7 +7,7 @@ import numpy as np
 
 from controllers import DiffIK
 from controllers.ik import orientation_error
-from sims.robot import HOME
+from sims.panda.robot import HOME
 
 
 def _random_q(arm, rng):

@@ -18,8 +18,8 @@ from controllers import (
     make_solver,
 )
 from controllers.problem import QPProblem
-from sims import scene
-from sims.robot import HOME, panda_arm
+from sims.panda import scene
+from sims.panda.robot import HOME, panda_arm
 
 DT = scene.PHYSICS_DT
 

@@ -45,7 +45,7 @@ def test_image_metrics():
 def test_backbone_training_improves_reconstruction_and_features_are_cached(tmp_path):
     from odeplan.backbones.images import pixel_episodes
     from odeplan.backbones.train_conv import train_backbone
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = tmp_path / "reach.hdf5"
     collect("reach", 3, data, image_size=16, progress=False)

@@ -97,7 +97,7 @@ def test_bad_arguments_name_the_value_and_the_choices(argv, message, capsys):
 def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     from odeplan.backbones.conv import ConvConfig
     from odeplan.backbones.train_conv import train_backbone
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = tmp_path / "reach.hdf5"
     collect("reach", 4, data, image_size=16, progress=False)
@@ -123,14 +123,15 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
 
 def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(tmp_path, monkeypatch, capsys):
     from odeplan import bench_world
+    from odeplan import train as train_module
     from odeplan.backbones.conv import ConvConfig
     from odeplan.backbones.train_conv import train_backbone
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = tmp_path / "reach.hdf5"
     collect("reach", 4, data, image_size=16, progress=False)
     train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
-    monkeypatch.setitem(bench_world.SIZES, "ci", (8, 1, 32, 4, 4, 1))  # a few steps: the plumbing, not quality
+    monkeypatch.setitem(train_module.SIZES, "ci", train_module.SizePreset(8, 1, 32, 4, 4, 1))  # a few steps: the plumbing, not quality
     out = tmp_path / "world.json"
     argv = ["bench", "world-model", "--data", str(data), "--backbone", str(tmp_path / "conv"), "--lr", "1e-3"]
     assert main([*argv, "--out", str(tmp_path / "bw"), "--json", str(out), "--quiet"]) == 0

@@ -74,7 +74,7 @@ def test_missing_or_wrong_directory_says_how_to_provide_one(tmp_path, monkeypatc
 def test_world_model_trains_on_cached_dinov2_features_and_checks_the_weights(tmp_path):
     from odeplan.cli import main
     from odeplan.world import ODEWorld
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = tmp_path / "reach.hdf5"
     collect("reach", 3, data, image_size=16, progress=False)

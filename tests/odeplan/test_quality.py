@@ -12,7 +12,7 @@ from odeplan.cli import main
 
 @pytest.mark.slow
 def test_ci_size_model_beats_copy_and_linear_extrapolation(tmp_path):
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = tmp_path / "push.hdf5"
     collect("push", 40, data, image_size=0, progress=False)

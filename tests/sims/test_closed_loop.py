@@ -1,28 +1,40 @@
-"""The closed-loop runner: it reproduces the expert, survives faulty drivers, counts late plans."""
+"""The closed loop: it reproduces the expert, survives faulty drivers, counts late plans."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sims.closed_loop import ExpertDriver, PlannerDriver, run_episode, summarise
-from sims.env import PandaEnv
-from sims.robot import panda_tracker
+from sims.core.drivers import ExpertDriver, PlannerDriver
+from sims.core.loop import run_episode, summarise
+from sims.panda.loop_env import PandaLoop
 
 
 @pytest.fixture(scope="module")
 def push_env():
-    env = PandaEnv("push", image_size=0)
+    env = PandaLoop("push")
     yield env
     env.close()
 
 
-def test_expert_through_the_runner_succeeds_without_violations(push_env):
-    tracker = panda_tracker(push_env.arm)
-    results = [run_episode(push_env, tracker, ExpertDriver(push_env), seed) for seed in (1000, 1001)]
+def short(env: PandaLoop, seconds: float):
+    """The episode length of ``env`` set to ``seconds`` until the block ends."""
+
+    class Short:
+        def __enter__(self):
+            env.env.episode_seconds = seconds
+
+        def __exit__(self, *exc):
+            env.env.episode_seconds = env.env.task.episode_seconds
+
+    return Short()
+
+
+def test_expert_through_the_loop_succeeds_without_violations(push_env):
+    results = [run_episode(push_env, ExpertDriver(push_env), seed) for seed in (1000, 1001)]
     summary = summarise(results)
     assert summary["success_rate"] == 1.0
-    assert summary["limit_violations"] == 0 and summary["faults"] == 0
+    assert summary["limit_violations"] == 0 and summary["faults"] == 0 and summary["diverged"] == 0
     assert summary["time_to_success_s"] < 8.0
     assert results[0].tracking_error < 0.1
 
@@ -58,16 +70,12 @@ class Failing:
 
 @pytest.mark.parametrize("how", ["raise", "nan"])
 def test_a_faulty_driver_never_raises_and_the_arm_is_held(push_env, how):
-    push_env.episode_seconds = 1.0
-    try:
-        tracker = panda_tracker(push_env.arm)
-        result = run_episode(push_env, tracker, Failing(how), 1000)
-    finally:
-        push_env.episode_seconds = push_env.task.episode_seconds
-    assert result.faults > 0 and not result.success
+    q0 = push_env.reset(1000)["joint_states"].copy()
+    with short(push_env, 1.0):
+        result = run_episode(push_env, Failing(how), 1000)
+    assert result.faults > 0 and not result.success and result.diverged is None
     assert result.limit_violations == 0
-    q0 = PandaEnv("push", image_size=0).reset(seed=1000)[0]["joint_states"]
-    assert np.max(np.abs(push_env.observe()["joint_states"] - q0)) < 0.05  # held at the start posture
+    assert np.max(np.abs(push_env.env.observe()["joint_states"] - q0)) < 0.05  # held at the start posture
 
 
 class SlowPlanner:
@@ -93,11 +101,18 @@ class SlowPlanner:
 
 
 def test_late_plans_are_counted_and_reported(push_env):
-    push_env.episode_seconds = 0.5
-    try:
-        result = run_episode(push_env, panda_tracker(push_env.arm), PlannerDriver(SlowPlanner(0.3)), 1000)
-    finally:
-        push_env.episode_seconds = push_env.task.episode_seconds
+    with short(push_env, 0.5):
+        result = run_episode(push_env, PlannerDriver(SlowPlanner(0.3)), 1000)
     record = result.record()
     assert record["replans"] == 4 and record["missed_deadlines"] == 4
     assert record["replan_ms_p50"] == pytest.approx(300.0)
+
+
+def test_recording_through_the_loop_matches_the_episode(push_env):
+    result = run_episode(push_env, ExpertDriver(push_env), 1002, record=True)
+    episode = result.episode
+    assert episode is not None and episode.success == result.success
+    # a row per 20 Hz frame, the terminal observation included
+    assert len(episode) == round(result.duration * 20) + 1
+    np.testing.assert_allclose(np.diff(episode.timestamps), 0.05, atol=1e-9)
+    assert episode.dones[-1] and not episode.dones[:-2].any()

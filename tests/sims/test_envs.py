@@ -10,14 +10,17 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sims
-from sims import InvalidActionError, PandaEnv, TargetTracking, UnknownTaskError, make_env
-from sims.collect import rollout
+from sims import InvalidActionError, SimConfigError, UnknownTaskError
+from sims.core.drivers import ExpertDriver
+from sims.core.loop import run_episode
+from sims.panda import ENV_IDS, PandaEnv, TargetTracking
+from sims.panda import make_tracking_env as make_env
+from sims.panda.loop_env import PandaLoop
 
-TASKS = list(sims.ENV_IDS)
+TASKS = list(ENV_IDS)
 
 
-@pytest.mark.parametrize("env_id", list(sims.ENV_IDS.values()))
+@pytest.mark.parametrize("env_id", list(ENV_IDS.values()))
 def test_check_env_on_every_registered_environment(env_id):
     env = gym.make(env_id)
     with warnings.catch_warnings():
@@ -51,10 +54,10 @@ def test_reset_and_step_give_finite_observations_of_the_declared_shapes(task):
 
 
 def test_same_seed_gives_the_same_trajectory():
-    env = make_env("pickplace", image_size=0)
-    a = rollout(env, seed=11).episode
-    b = rollout(env, seed=11).episode
-    c = rollout(env, seed=12).episode
+    env = PandaLoop("pickplace")
+    expert = ExpertDriver(env)
+    a, b, c = (run_episode(env, expert, seed, record=True).episode for seed in (11, 11, 12))
+    assert a is not None and b is not None and c is not None
     for key in a.obs:
         np.testing.assert_array_equal(a.obs[key], b.obs[key])
     np.testing.assert_array_equal(a.actions, b.actions)
@@ -88,7 +91,7 @@ def test_bad_actions_and_names():
         env.step(np.full(8, np.nan))
     with pytest.raises(UnknownTaskError, match="expected one of"):
         PandaEnv("stack")
-    with pytest.raises(ValueError, match="image_size"):
+    with pytest.raises(SimConfigError, match="image_size"):
         PandaEnv("reach", image_size=5)
 
 

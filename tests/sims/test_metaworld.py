@@ -11,7 +11,7 @@ pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
 from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
 from sims.external import run_episode
-from sims.metaworld import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, task_names
+from sims.metaworld.mocap import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, task_names
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +128,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpo
 
 def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_path):
     from odeplan.data import EpisodeReader
-    from sims.suite import bench_suite, suite_tasks
+    from sims.bench.suite import bench_suite, suite_tasks
 
     assert suite_tasks("metaworld", None)[0] == "metaworld:reach-v3" and len(suite_tasks("metaworld", None)) == 6
     assert suite_tasks("metaworld", "push-v3, metaworld:door-open-v3") == [
@@ -152,8 +152,8 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
 
 
 def test_merging_files_of_other_layouts_is_refused(tmp_path):
-    from sims.collect import collect
-    from sims.recorder import merge_files
+    from sims.runs import collect
+    from odeplan.episode_writer import merge_files
 
     collect("reach", 1, tmp_path / "panda.hdf5", image_size=0, progress=False)
     collect("metaworld:reach-v3", 1, tmp_path / "mw.hdf5", image_size=0, progress=False)

@@ -9,8 +9,8 @@ pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
 from sims.exceptions import InvalidActionError, UnknownTaskError
 from sims.external import ExpertDriver, check_task, run_episode
-from sims.metaworld import MetaWorldEnv
-from sims.metaworld_torque import TORQUE_LIMITS, TorqueSawyerEnv
+from sims.metaworld.mocap import MetaWorldEnv
+from sims.metaworld.torque import TORQUE_LIMITS, TorqueSawyerEnv
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sims.exceptions import InvalidActionError
-from sims.pusher import EPISODE_FRAMES, PusherEnv
+from sims.gym.pusher import EPISODE_FRAMES, PusherEnv
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_task_names_and_what_pusher_cannot_do(tmp_path):
 
     from odeplan.cli.args import task_name
     from sims.exceptions import SimError
-    from sims.external import run
+    from sims.runs import run
 
     assert task_name("gym:Pusher-v5") == "gym:Pusher-v5"
     with pytest.raises(argparse.ArgumentTypeError, match="gym:Pusher-v5"):
@@ -109,7 +109,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpo
 
     from odeplan.cli import main
     from odeplan.data import EpisodeReader
-    from sims.pusher import ACTION_LAYOUT
+    from sims.gym.pusher import ACTION_LAYOUT
 
     data = tmp_path / "pusher.hdf5"
     assert main(["collect", "--task", "gym:Pusher-v5", "--episodes", "2", "--out", str(data), "--image-size", "0",
@@ -130,7 +130,7 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpo
 
 def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp_path):
     from odeplan.data import EpisodeReader
-    from sims.collect import collect
+    from sims.runs import collect
 
     for name, noise in (("clean", 0.0), ("noisy", 0.03)):
         collect("gym:Pusher-v5", 1, tmp_path / f"{name}.hdf5", image_size=0, seed=5, progress=False,
@@ -152,7 +152,7 @@ def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp
 
 def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(tmp_path):
     from odeplan.data import EpisodeReader
-    from sims.suite import bench_suite
+    from sims.bench.suite import bench_suite
 
     result = bench_suite("gym", None, tmp_path, episodes=1, mode="sequential", prepare_size="ci", demos=2,
                          progress=False, world_steps=10, head_steps=10, target_noise=0.03)  # fmt: skip

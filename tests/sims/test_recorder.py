@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from sims import EpisodeFileError
-from sims.collect import collect
-from sims.recorder import Episode, EpisodeReader, EpisodeWriter
+from sims.runs import collect
+from odeplan.data import Episode, EpisodeReader
+from odeplan.episode_writer import EpisodeWriter
 
 
 def fake_episode(t: int, seed: int, rng: np.random.Generator) -> Episode:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from sims.closed_loop import run
+from sims.runs import run
 
 
 def _clean(result):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
+from sims.panda.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
 
 HALF = 0.02  # [m] half the cube's side
 PLATE_RADIUS = 0.07  # [m]

@@ -2,7 +2,7 @@
 
 ``PandaEnv.step`` takes the 7 joint torques [Nm] and the gripper force [N] and
 advances one control period (one 2 ms physics step at 500 Hz), so any
-controller can drive it; ``sims.tracking.TargetTracking`` wraps it to take
+controller can drive it; ``sims.panda.tracking.TargetTracking`` wraps it to take
 proprioceptive targets at frame rate. Physics accessors (``begin_control_step``,
 ``end_control_step``, ``observe``) are public so a wrapper can run its own
 controller between physics steps without building an observation each time.
@@ -17,9 +17,6 @@ is ``env.goal`` after ``reset``.
 
 from __future__ import annotations
 
-import atexit
-import weakref
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -27,58 +24,14 @@ import mujoco
 import numpy as np
 
 from controllers import PoseTarget
-from sims import scene
-from sims.exceptions import InvalidActionError, SimError
-from sims.robot import HOME, down_with_yaw, panda_arm, panda_ik
-from sims.tasks import Task, make_task
+from sims.core.goal import Goal
+from sims.core.render import Renderer
+from sims.exceptions import InvalidActionError, SimConfigError
+from sims.panda import scene
+from sims.panda.robot import HOME, down_with_yaw, panda_arm, panda_ik
+from sims.panda.tasks import Task, make_task
 
 INIT_NOISE = 0.05  # [rad] uniform noise on the start posture
-
-
-@dataclass(frozen=True)
-class Goal:
-    """image: (H, W, 3) uint8 or None; state: the observation dict at the goal; instruction."""
-
-    image: np.ndarray | None
-    state: dict[str, np.ndarray]
-    instruction: str
-
-
-_OPEN_RENDERERS: weakref.WeakSet[Renderer] = weakref.WeakSet()
-_EXIT_HOOK: list[bool] = []
-
-
-def _close_renderers() -> None:
-    """Free GL contexts before the EGL display goes away at interpreter exit."""
-    for r in list(_OPEN_RENDERERS):
-        r.close()
-
-
-class Renderer:
-    """Off-screen camera frames with shadows, reflections and skybox off (for speed)."""
-
-    def __init__(self, model: mujoco.MjModel, size: int, camera: str = scene.CAMERA) -> None:
-        self._renderer = mujoco.Renderer(model, size, size)
-        _OPEN_RENDERERS.add(self)
-        if not _EXIT_HOOK:  # after the GL back-end's own exit hook, so that ours runs first
-            atexit.register(_close_renderers)
-            _EXIT_HOOK.append(True)
-        flags = self._renderer.scene.flags
-        for flag in (
-            mujoco.mjtRndFlag.mjRND_SHADOW,
-            mujoco.mjtRndFlag.mjRND_REFLECTION,
-            mujoco.mjtRndFlag.mjRND_SKYBOX,
-        ):
-            flags[flag] = 0
-        self.camera = camera
-
-    def __call__(self, data: mujoco.MjData) -> np.ndarray:
-        self._renderer.update_scene(data, camera=self.camera)
-        return self._renderer.render()
-
-    def close(self) -> None:
-        self._renderer.close()
-        _OPEN_RENDERERS.discard(self)
 
 
 class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
@@ -96,9 +49,9 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     ) -> None:
         self.task = make_task(task) if isinstance(task, str) else task
         if image_size < 0 or (0 < image_size < 16) or image_size > 1024:
-            raise ValueError(f"image_size must be 0 (no image) or in [16, 1024], got {image_size}")
+            raise SimConfigError(f"image_size must be 0 (no image) or in [16, 1024], got {image_size}")
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise SimConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.image_size = int(image_size)
         self.render_mode = render_mode
         self.episode_seconds = float(episode_seconds or self.task.episode_seconds)
@@ -159,13 +112,7 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     def _camera_frame(self, data: mujoco.MjData) -> np.ndarray:
         if self._renderer is None:
-            try:
-                self._renderer = Renderer(self.model, self.image_size, self._camera)
-            except Exception as err:
-                raise SimError(
-                    f"cannot create an off-screen renderer ({err}); set MUJOCO_GL=egl before mujoco is first "
-                    "imported, or pass image_size=0 for observations without images"
-                ) from err
+            self._renderer = Renderer(self.model, self.image_size, self._camera)
         return self._renderer(data)
 
     @property

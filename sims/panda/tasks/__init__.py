@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from sims.exceptions import UnknownTaskError
-from sims.tasks.base import GoalPose, Task
-from sims.tasks.drawer import Drawer
-from sims.tasks.pickplace import PickPlace
-from sims.tasks.push import Push
-from sims.tasks.reach import Reach
+from sims.panda.tasks.base import GoalPose, Task
+from sims.panda.tasks.drawer import Drawer
+from sims.panda.tasks.pickplace import PickPlace
+from sims.panda.tasks.push import Push
+from sims.panda.tasks.reach import Reach
 
 TASKS: dict[str, type[Task]] = {"reach": Reach, "push": Push, "pickplace": PickPlace, "drawer": Drawer}
 

@@ -15,30 +15,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-SUITES = {
-    "metaworld": ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "door-open-v3", "button-press-v3"),
-    "gym": ("Pusher-v5",),
-    # Way (b): the tasks whose scripted policy still succeeds with the hand torque-driven.
-    "metaworld-torque": ("reach-v3", "drawer-open-v3"),
-}
-PREFIXES = {"metaworld": "metaworld:", "gym": "gym:", "metaworld-torque": "metaworld-torque:"}
-
-
-def suite_tasks(suite: str, tasks: str | None) -> list[str]:
-    """The environment names of ``tasks`` (comma-separated; the suite's default set when None)."""
-    from odeplan.exceptions import UsageError
-
-    if suite not in SUITES:
-        raise UsageError(f"unknown suite {suite!r}; expected one of {sorted(SUITES)}")
-    names = [t.strip() for t in tasks.split(",") if t.strip()] if tasks else list(SUITES[suite])
-    prefix = PREFIXES[suite]
-    names = [n if n.startswith(prefix) else prefix + n for n in names]
-    from sims.external import check_task
-
-    for name in names:
-        check_task(name)  # an unknown name fails here, before anything is trained
-    return names
-
+from sims.exceptions import MissingCheckpointError
+from sims.registry import suite_tasks
 
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
@@ -46,7 +24,7 @@ def prepare(
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes)."""
-    from sims.collect import collect
+    from sims.runs import collect
 
     data = folder / "demos.hdf5"
     folder.mkdir(parents=True, exist_ok=True)
@@ -90,20 +68,20 @@ def bench_suite(
     ``multitask``: also one world model and heads trained on every task's demonstrations
     together (``<root>/multitask``), each task told apart only by its goal observation,
     run on the same seeds (``planner_multitask``, ``bc_multitask``)."""
-    from sims.closed_loop import run
-    from sims.recorder import merge_files
+    from odeplan.episode_writer import merge_files
+    from sims.runs import run
 
     root = Path(root)
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
     if prepare_size is not None:
         result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise}
     for task in suite_tasks(suite, tasks):
-        folder = root / task.split(":", 1)[1]
+        folder = root / task.split(":")[-1]
         ck = folder / "ck"
         if prepare_size is not None:
             ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise)
         if not (ck / "world").exists():
-            raise FileNotFoundError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
+            raise MissingCheckpointError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}
         for policy in ("planner", "bc", "expert"):
             r = run(task, policy, episodes, seed, None if policy == "expert" else ck, mode, progress=progress)
@@ -121,10 +99,10 @@ def bench_suite(
         folder = root / "multitask"
         data = folder / "demos.hdf5"
         if not data.exists():
-            sources = [root / t.split(":", 1)[1] / "demos.hdf5" for t in names]
+            sources = [root / t.split(":")[-1] / "demos.hdf5" for t in names]
             missing = [str(s) for s in sources if not s.exists()]
             if missing:
-                raise FileNotFoundError(f"multitask needs every task's demonstrations; missing {missing}")
+                raise MissingCheckpointError(f"multitask needs every task's demonstrations; missing {missing}")
             merge_files(data, sources)
         ck = train_checkpoint(folder, data, prepare_size or "default", lr, mode, progress, world_steps, head_steps)
         for task in names:

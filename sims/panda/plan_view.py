@@ -1,20 +1,20 @@
-"""Videos of closed-loop episodes: the scene beside what the plan in force shows.
+"""Videos of Panda closed-loop episodes: the scene beside what the plan in force shows.
 
 ``PlanView`` renders, for every video frame, the overview camera beside the arm posed at
 the plan's last target (state models) or the frame decoded from the plan's last subgoal
-(pixel models); ``write_video`` writes the frames atomically.
+(pixel models).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from sims import scene
-from sims.env import PandaEnv, Renderer
+from sims.core.render import Renderer
+from sims.panda import scene
+from sims.panda.env import PandaEnv
 
 
 def _is_state(world: Any) -> bool:
@@ -26,14 +26,15 @@ def _is_state(world: Any) -> bool:
 class PlanView:
     """Renders the arm where the plan in force puts it at its last subgoal, beside the camera."""
 
-    def __init__(self, env: PandaEnv, size: int = 128) -> None:
-        self.env, self.size = env, size
+    def __init__(self, env: PandaEnv, world: Any = None, size: int = 128, fps: float = 20.0) -> None:
+        self.env, self.world, self.size, self.fps = env, world, size, fps
+        self.every = max(1, round(1.0 / (fps * scene.PHYSICS_DT)))  # control steps per video frame
         self.data = mujoco.MjData(env.model)
         self.camera = Renderer(env.model, size, scene.OVERVIEW)
         self.plan_view = Renderer(env.model, size, scene.OVERVIEW)
 
-    def frame(self, driver: Any, world: Any) -> np.ndarray:
-        env, d = self.env, self.data
+    def frame(self, driver: Any) -> np.ndarray:
+        env, d, world = self.env, self.data, self.world
         live = self.camera(env.data)
         d.qpos[:] = env.data.qpos
         d.mocap_pos[:] = env.data.mocap_pos
@@ -58,14 +59,3 @@ class PlanView:
     def close(self) -> None:
         self.camera.close()
         self.plan_view.close()
-
-
-def write_video(path: str | Path, frames: list[Any], fps: float = 20.0) -> None:
-    """Atomically: a temporary file renamed over ``path``."""
-    import imageio.v2 as imageio
-
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    imageio.mimsave(tmp, frames, fps=fps, macro_block_size=1)
-    tmp.replace(out)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims import scene
-from sims.tasks.base import GoalPose, Task
+from sims.panda import scene
+from sims.panda.tasks.base import GoalPose, Task
 
 
 class Reach(Task):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims.tasks.base import GoalPose, Task, joint_dof, joint_qpos
+from sims.panda.tasks.base import GoalPose, Task, joint_dof, joint_qpos
 
 OPEN = 0.12  # [m] pulled out at least this far
 TRAVEL = 0.2  # [m] the drawer's full travel

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
+from sims.panda.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
 
 HALF = 0.025  # [m] half the block's side
 HALF_HEIGHT = 0.02  # [m] half its height: low enough to pass under the hand when it tips

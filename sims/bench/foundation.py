@@ -17,12 +17,16 @@ import numpy as np
 from tqdm import tqdm
 
 from controllers import QPTracker, TrackerConfig, TrackingTarget
-from sims import scene
-from sims.collect import rollout
-from sims.env import PandaEnv
-from sims.robot import HOME
-from sims.tasks import TASKS
-from sims.tracking import TargetTracking
+from sims.core.drivers import ExpertDriver
+from sims.core.faults import DivergenceGuard
+from sims.core.loop import run_episode
+from sims.core.tracked_step import VIOLATION_TOL, TrackedStep
+from sims.panda import scene
+from sims.panda.env import PandaEnv
+from sims.panda.loop_env import PandaLoop
+from sims.panda.robot import HOME
+from sims.panda.tasks import TASKS
+from sims.panda.tracking import TargetTracking
 
 BACKENDS = ("osqp", "osqp_no_shortcut", "daqp", "osqp_qpsolvers")
 
@@ -63,7 +67,7 @@ def bench_tracker(steps: int = 2000, repeats: int = 3, progress: bool = True) ->
         times: list[float] = []
         errors: list[float] = []
         statuses: Counter[str] = Counter()
-        violations = 0
+        violations = diverged = 0
         iterations: list[int] = []
         for _ in range(repeats):
             env.reset(seed=0)
@@ -71,21 +75,25 @@ def bench_tracker(steps: int = 2000, repeats: int = 3, progress: bool = True) ->
             d.qpos[arm.qpos_idx] = HOME
             d.qvel[:] = 0
             mujoco.mj_forward(m, d)
-            tracker = _tracker(env, backend)
+            step = TrackedStep(_tracker(env, backend))
+            guard = DivergenceGuard()
+            guard.start(d)
             targets = [TrackingTarget(q_ref[k], qd_ref[k], gripper=0.04) for k in range(steps)]
             for k in range(steps):
                 mujoco.mj_step1(m, d)
                 start = time.perf_counter()
-                state = arm.read_state(d)
-                cmd = tracker.command(state, targets[k])
+                cmd = step.command(d, targets[k])
                 times.append(time.perf_counter() - start)
                 statuses[cmd.status.split(":")[0]] += 1
-                tracker.apply(cmd, d)
+                step.tracker.apply(cmd, d)
                 mujoco.mj_step2(m, d)
+                if guard.check(d) is not None:
+                    diverged += 1
+                    break
                 q, qd = d.qpos[arm.qpos_idx], d.qvel[arm.dof_idx]
                 violations += int(
-                    np.any(q < arm.q_min - 1e-3)
-                    or np.any(q > arm.q_max + 1e-3)
+                    np.any(q < arm.q_min - VIOLATION_TOL)
+                    or np.any(q > arm.q_max + VIOLATION_TOL)
                     or np.any(np.abs(qd) > arm.velocity_limits * 1.01)
                     or np.any(np.abs(cmd.torques) > arm.tau_max + 1e-9)
                 )
@@ -96,6 +104,7 @@ def bench_tracker(steps: int = 2000, repeats: int = 3, progress: bool = True) ->
             "median_us": float(np.median(us)),
             "p99_us": float(np.percentile(us, 99)),
             "violations": violations,
+            "diverged": diverged,
             "tracking_error_rad": float(np.sqrt(np.mean(np.square(errors)))),
             "status": dict(statuses),
             "mean_iterations": float(np.mean(iterations)),
@@ -111,6 +120,7 @@ def bench_tracker(steps: int = 2000, repeats: int = 3, progress: bool = True) ->
         "median_us": default["median_us"],
         "p99_us": default["p99_us"],
         "violations": default["violations"],
+        "diverged": sum(r["diverged"] for r in results.values() if "diverged" in r),
         "tracking_error_rad": default["tracking_error_rad"],
         "steps": steps * repeats,
         "unconstrained_fraction": default["status"].get("solved (unconstrained)", 0) / (steps * repeats),
@@ -180,25 +190,31 @@ def bench_sim(task: str = "push", seconds: float = 20.0, renders: int = 200, pro
     ``realtime_factor`` replays recorded expert targets, so it measures the environment
     (physics, tracker, observations) alone; ``realtime_factor_with_expert`` includes the
     scripted expert's differential IK, as when collecting demonstrations."""
+    loop = PandaLoop(task)
+    expert = ExpertDriver(loop)
     env = TargetTracking(PandaEnv(task, image_size=0))
     sim_time = wall_expert = 0.0
     recorded: list[tuple[int, np.ndarray]] = []
-    seed = 0
+    seed = diverged = 0
     bar = tqdm(total=round(2 * seconds, 1), desc=f"bench sim {task}", disable=not progress, unit="sim s")
     while sim_time < seconds:
         start = time.perf_counter()
-        result = rollout(env, seed)
+        result = run_episode(loop, expert, seed, record=True)
         wall_expert += time.perf_counter() - start
-        sim_time += float(result.episode.timestamps[-1])
-        recorded.append((seed, result.episode.actions[:-1]))
-        bar.update(round(float(result.episode.timestamps[-1]), 1))
+        diverged += result.diverged is not None
+        if result.episode is not None:
+            sim_time += float(result.episode.timestamps[-1])
+            recorded.append((seed, result.episode.actions[:-1]))
+            bar.update(round(float(result.episode.timestamps[-1]), 1))
         seed += 1
+    loop.close()
     wall_replay = 0.0
     for seed, actions in recorded:
         env.reset(seed=seed)
         start = time.perf_counter()
         for action in actions:
-            env.step(action)
+            if env.step(action)[3]:  # truncated: diverged
+                break
         wall_replay += time.perf_counter() - start
         bar.update(round(len(actions) / env.frame_rate, 1))
     bar.close()
@@ -218,6 +234,7 @@ def bench_sim(task: str = "push", seconds: float = 20.0, renders: int = 200, pro
         "realtime_factor": sim_time / wall_replay,
         "realtime_factor_with_expert": sim_time / wall_expert,
         "sim_seconds": sim_time,
+        "diverged": diverged,
         "render_ms": float(np.median(render_times) * 1e3),
         "render_ms_p99": float(np.percentile(render_times, 99) * 1e3),
     }
@@ -225,18 +242,22 @@ def bench_sim(task: str = "push", seconds: float = 20.0, renders: int = 200, pro
 
 def bench_experts(tasks: list[str] | None = None, seeds: int = 100, progress: bool = True) -> dict[str, Any]:
     """Success rate of each task's scripted expert over ``seeds`` seeds (0 … seeds − 1)."""
-    out: dict[str, Any] = {"success": {}, "time_to_success_s": {}, "limit_violations": {}, "seeds": seeds}
+    out: dict[str, Any] = {"success": {}, "time_to_success_s": {}, "limit_violations": {}, "diverged": {},
+                           "seeds": seeds}  # fmt: skip
     for task in tasks or list(TASKS):
-        env = TargetTracking(PandaEnv(task, image_size=0))
-        wins, times, violations = 0, [], 0
+        env = PandaLoop(task)
+        expert = ExpertDriver(env)
+        wins, times, violations, diverged = 0, [], 0, 0
         for seed in tqdm(range(seeds), desc=f"expert {task}", disable=not progress):
-            result = rollout(env, seed)
+            result = run_episode(env, expert, seed)
             violations += result.limit_violations
-            if result.episode.success:
+            diverged += result.diverged is not None
+            if result.success:
                 wins += 1
-                times.append(float(result.episode.timestamps[-1]))
+                times.append(float(result.duration))
         env.close()
         out["success"][task] = wins / seeds
         out["time_to_success_s"][task] = float(np.mean(times)) if times else float("nan")
         out["limit_violations"][task] = violations
+        out["diverged"][task] = diverged
     return out

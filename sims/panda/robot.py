@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 
 from controllers import Arm, DiffIK, GripperSpec, IKConfig, QPTracker, TrackerConfig
-from sims import scene
+from sims.panda import scene
 
 # A comfortable start: gripper 0.40 m in front of the base, 0.47 m up, pointing down.
 HOME = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.7, 0.785])

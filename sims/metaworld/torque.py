@@ -28,16 +28,16 @@ which the weld pulls, gets to 5.5 cm).
 
 from __future__ import annotations
 
-from collections import Counter
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from controllers import Arm, ControllerError, QPTracker, TrackerConfig, TrackingTarget
-from sims.env import Renderer
+from controllers import Arm, QPTracker, TrackerConfig, TrackingTarget
+from sims.core.render import Renderer
+from sims.core.tracked_step import TrackedStep, TrackingStats
 from sims.exceptions import InvalidActionError
-from sims.metaworld import CAMERA, MetaWorldEnv, check_task
+from sims.metaworld.mocap import CAMERA, MetaWorldEnv, check_task
 
 PREFIX = "metaworld-torque:"
 JOINTS = tuple(f"right_j{i}" for i in range(7))
@@ -50,9 +50,6 @@ HAND_SITE = "odeplan_hand"
 IK_MARGIN = 0.05  # [rad] inside each joint range
 CATCH_UP = 0.015  # [m] the hand this close to its target before the gripper may close
 
-
-def is_torque_task(task: str) -> bool:
-    return task.startswith(PREFIX)
 
 
 class TorqueSawyerEnv(MetaWorldEnv):
@@ -73,6 +70,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
         env.model, env.data = model, mujoco.MjData(model)
         self.arm = Arm(model, JOINTS, tuple(f"motor_{j}" for j in JOINTS), VELOCITY_LIMITS, site=HAND_SITE)
         self.tracker = QPTracker(self.arm, TrackerConfig(dt=float(model.opt.timestep), kp=kp, kd=2.0 * kp**0.5))
+        self.tracked = TrackedStep(self.tracker)
         self.fingers = np.array([i for i in range(model.nu) if i not in set(self.arm.actuator_idx.tolist())])
         self.image_size = image_size
         self.renderer = Renderer(model, image_size, CAMERA) if image_size else None
@@ -82,8 +80,6 @@ class TorqueSawyerEnv(MetaWorldEnv):
         self.closing = False
         self.q_target = np.zeros(7)
         self.hand_rotation = np.eye(3)
-        self.qp_status: Counter[str] = Counter()
-        self.limit_violations = 0
         env.do_simulation = self._simulate  # the motors follow the tracker during Meta-World's step
 
     def _simulate(self, ctrl: Any, n_frames: int) -> None:
@@ -93,17 +89,10 @@ class TorqueSawyerEnv(MetaWorldEnv):
             d.ctrl[self.arm.actuator_idx] = 0.0
             mujoco.mj_step(m, d, n_frames)
             return
-        lo, hi = self.arm.q_min - 1e-3, self.arm.q_max + 1e-3
+        target = TrackingTarget(self.q_target)
         for _ in range(n_frames):
             mujoco.mj_forward(m, d)
-            state = self.arm.read_state(d)
-            try:
-                cmd = self.tracker.command(state, TrackingTarget(self.q_target), validate=False)
-            except ControllerError as err:
-                cmd = self.tracker.fallback(state, f"tracker: {err}")
-            self.qp_status[cmd.status] += 1
-            self.limit_violations += int(np.any(state.q < lo) or np.any(state.q > hi))
-            d.ctrl[self.arm.actuator_idx] = cmd.torques
+            d.ctrl[self.arm.actuator_idx] = self.tracked.command(d, target).torques
             mujoco.mj_step(m, d)
         mujoco.mj_rnePostConstraint(m, d)
 
@@ -117,8 +106,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
         mujoco.mj_forward(self.model, d)
         self.q_target = d.qpos[self.arm.qpos_idx].copy()
         self.hand_rotation = d.xmat[self.hand].reshape(3, 3).copy()
-        self.tracker.reset()
-        self.qp_status, self.limit_violations = Counter(), 0
+        self.tracked.reset()
         self.closing = False
         self.driving = True
         self._raw = np.asarray(self.env._get_obs(), dtype=np.float64)
@@ -193,8 +181,8 @@ class TorqueSawyerEnv(MetaWorldEnv):
         """Largest joint error [rad]."""
         return float(np.max(np.abs(target[:7] - obs["joint_states"])))
 
-    def tracker_report(self) -> tuple[Counter[str], int]:
-        return Counter(self.qp_status), self.limit_violations
+    def tracking(self) -> TrackingStats:
+        return self.tracked.stats
 
     def env_args(self) -> dict[str, Any]:
         return {

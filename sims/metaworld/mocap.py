@@ -30,15 +30,16 @@ Needs the optional extra: ``pip install -e ".[metaworld]"``.
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
-from sims.env import Goal, Renderer
-from sims.exceptions import InvalidActionError, SimError, UnknownTaskError
+from sims.core.goal import Goal
+from sims.core.render import Renderer
+from sims.core.tracked_step import TrackingStats
+from sims.exceptions import InvalidActionError, MissingDependencyError, UnknownTaskError
 
 PREFIX = "metaworld:"
 CAMERA = "corner"
@@ -48,15 +49,14 @@ GOAL_SETTLE_STEPS = 5  # steps the expert keeps acting after success before the 
 MAX_STEPS = 500  # Meta-World's own episode length (6.25 s at 80 Hz)
 
 
-def is_metaworld(task: str) -> bool:
-    return task.startswith(PREFIX)
-
 
 def _environments() -> dict[str, Any]:
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
     except ImportError as e:
-        raise SimError('Meta-World tasks need the metaworld package: pip install -e ".[metaworld]"') from e
+        raise MissingDependencyError(
+            'Meta-World tasks need the metaworld package: pip install -e ".[metaworld]"'
+        ) from e
     return dict(ALL_V3_ENVIRONMENTS)
 
 
@@ -190,8 +190,8 @@ class MetaWorldEnv:
         """Distance [m] from the hand to its target."""
         return float(np.linalg.norm(target[:3] - obs["ee_pos"]))
 
-    def tracker_report(self) -> tuple[Counter[str], int]:
-        return Counter(), 0  # the mocap moves the hand; no tracker of the project's runs
+    def tracking(self) -> TrackingStats:
+        return TrackingStats()  # the mocap moves the hand; no tracker of the project's runs
 
     def env_args(self) -> dict[str, Any]:
         return {

@@ -1,4 +1,5 @@
-"""Writing demonstration files (the layout and the reader are in ``odeplan.data``).
+"""Writing demonstration files (the layout and the reader are in ``odeplan.data``; this module
+and that one are the only owners of the format).
 
 Writing is crash-safe: every finished episode goes to its own part file
 (temporary name, then rename) under ``<out>.parts/``; ``EpisodeWriter.close``
@@ -21,7 +22,15 @@ import numpy as np
 from odeplan.data import FORMAT_VERSION, Episode, EpisodeReader, demo_index
 from odeplan.exceptions import EpisodeFileError
 
-__all__ = ["Episode", "EpisodeReader", "EpisodeWriter", "merge_files"]
+__all__ = ["EpisodeWriter", "merge_files"]
+
+# Recording settings that episodes of one file must share (mixing them would mix datasets).
+SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout")
+
+
+def _setting(env_args: dict[str, Any], key: str) -> Any:
+    """A recording setting of ``env_args``; files from before target noise was recorded had none."""
+    return env_args.get(key, 0.0 if key == "target_noise" else None)
 
 
 def _write_demo(group: h5py.Group, ep: Episode) -> None:
@@ -70,6 +79,14 @@ class EpisodeWriter:
             if reader.env_args and reader.env_args.get("env_name") != env_args.get("env_name"):
                 raise EpisodeFileError(
                     f"{self.path} holds {reader.env_args.get('env_name')!r} episodes, not {env_args.get('env_name')!r}"
+                )
+            changed = {k: (_setting(reader.env_args, k), _setting(env_args, k)) for k in SETTINGS
+                       if reader.env_args and _setting(reader.env_args, k) != _setting(env_args, k)}  # fmt: skip
+            if changed:
+                said = ", ".join(f"{k} {old!r} in the file, {new!r} asked" for k, (old, new) in changed.items())
+                raise EpisodeFileError(
+                    f"{self.path} was recorded with other settings ({said}); collect into a new file, "
+                    "or repeat the file's settings to add to it"
                 )
             self._existing, self._seeds = len(reader), list(reader.seeds)
         for part in self._part_files():

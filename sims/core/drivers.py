@@ -1,0 +1,138 @@
+"""What drives the arm in closed loop: the scripted expert, the ODEWorld planner or a
+behaviour-cloning head, behind one protocol.
+
+A driver is asked for a decision when it is ``due`` and handed the newest observation
+only then; between decisions the loop reads its ``target`` at every control step.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sims.core.goal import Goal
+from sims.exceptions import MissingCheckpointError, SimConfigError
+
+POLICIES = ("planner", "bc", "expert", "open-loop")
+
+
+class Driver(Protocol):
+    """Decisions from observations, targets at any time (the environment's target layout)."""
+
+    name: str
+
+    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None: ...
+    def due(self, time: float) -> bool: ...
+    def step(self, obs: dict[str, np.ndarray], time: float) -> None: ...
+    def target(self, time: float) -> np.ndarray: ...
+    def report(self) -> dict[str, Any]: ...
+    def defer(self, time: float) -> None: ...
+
+
+class ExpertDriver:
+    """The environment's scripted expert (the oracle), asked once per frame."""
+
+    name = "expert"
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.period = env.frame_steps * env.control_dt
+        self.action = np.zeros(0)
+        self.next = 0.0
+
+    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
+        self.next = self.env.time
+
+    def due(self, time: float) -> bool:
+        return time >= self.next - 1e-9
+
+    def step(self, obs: dict[str, np.ndarray], time: float) -> None:
+        self.action = np.asarray(self.env.expert_target(obs), dtype=np.float64)
+        self.next += self.period
+
+    def target(self, time: float) -> np.ndarray:
+        return self.action
+
+    def report(self) -> dict[str, Any]:
+        return {}
+
+    def defer(self, time: float) -> None:
+        self.next = time + self.period
+
+
+class PlannerDriver:
+    """An ``odeplan.Planner`` (ODEWorld plans, or the behaviour-cloning head)."""
+
+    def __init__(self, planner: Any, name: str = "planner") -> None:
+        self.planner, self.name = planner, name
+
+    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
+        self.planner.reset(goal.observation())
+
+    def due(self, time: float) -> bool:
+        return bool(self.planner.due(time))
+
+    def step(self, obs: dict[str, np.ndarray], time: float) -> None:
+        self.planner.step(obs, time)
+
+    def target(self, time: float) -> np.ndarray:
+        return np.asarray(self.planner.target(time))[0]
+
+    def report(self) -> dict[str, Any]:
+        p = self.planner
+        return {"replan_ms": list(p.latencies_ms), "missed_deadlines": int(p.missed_deadlines)}
+
+    def defer(self, time: float) -> None:
+        self.planner.next_replan = time + self.planner.period_s
+
+    def preview(self) -> Any:
+        """The plan in force, for videos."""
+        return self.planner.active
+
+
+def shipped_checkpoint(name: str, obs: str = "state") -> Path:
+    """The checkpoint folder shipped with odeplan as ``<name>-<obs>``."""
+    import odeplan
+
+    path = Path(odeplan.__file__).parent / "checkpoints" / f"{name}-{obs}"
+    if not (path / "world").exists():
+        raise MissingCheckpointError(
+            f"odeplan ships no {obs} checkpoint named {name!r} (looked in {path}); pass --checkpoint DIR"
+        )
+    return path
+
+
+def checkpoint_obs(checkpoint: str | Path) -> str:
+    """'state' or 'pixels': what the world model of a checkpoint folder reads."""
+    config = Path(checkpoint) / "world" / "config.json"
+    if not config.exists():
+        raise MissingCheckpointError(
+            f"no world model at {config.parent}: a checkpoint folder holds world/, idm-<mode>/ and bc/"
+        )
+    return "state" if json.loads(config.read_text())["backbone"].get("kind") == "state" else "pixels"
+
+
+def make_driver(
+    policy: str, env: Any, checkpoint: str | Path | None, mode: str = "sequential", **planner_kw: Any
+) -> tuple[Driver, Any]:
+    """(driver, its world model or None) for ``policy`` (one of POLICIES). ``checkpoint``: a
+    folder with ``world/`` and a head folder per mode (``idm-<mode>/``, ``bc/``); the expert
+    needs ``env`` only."""
+    if policy not in POLICIES:
+        raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
+    if policy == "expert":
+        return ExpertDriver(env), None
+    if checkpoint is None:
+        raise MissingCheckpointError(f"policy {policy!r} needs a checkpoint folder (--checkpoint DIR)")
+    from odeplan.planner import Planner, PlannerConfig
+
+    root = Path(checkpoint)
+    head = root / ("bc" if policy == "bc" else f"idm-{mode}")
+    if not head.exists():
+        raise MissingCheckpointError(f"no head for policy {policy!r} at {head}; make one with odeplan train-idm")
+    config = PlannerConfig(open_loop=policy == "open-loop", **planner_kw)
+    planner = Planner.load(root / "world", head, config)
+    return PlannerDriver(planner, policy), planner.world

@@ -1,0 +1,114 @@
+"""Benchmark environments the project did not write (Meta-World, Gymnasium's Pusher), as the
+closed loop drives them: ``FrameLoop`` makes one of their frames one control step.
+
+Such an environment keeps its own control, expert and success test. What it must have:
+
+- ``reset(seed)`` → (observation, info), after which ``goal`` is set; ``step(target)`` →
+  (observation, reward, terminated, truncated, info with ``success``);
+- ``expert_target()``: the scripted expert's target at the current step;
+- ``target_bounds()``, ``hold_target(obs)`` (the safe target: stay where you are),
+  ``target_error(target, obs)``, ``tracking()`` (``TrackingStats`` of its tracker, if any);
+- ``env_args()`` (with the ``action_layout`` of its targets), ``task``, ``instruction``,
+  ``frame_rate``, ``time``, ``data`` (MuJoCo's), ``image_size``, ``max_steps``, ``close()``.
+
+An episode ends when the environment terminates (Meta-World's success) or at its length;
+success is the environment's own test at that step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from sims.core.goal import Goal
+from sims.core.loop import Outcome
+from sims.core.tracked_step import TrackingStats
+from sims.exceptions import SimConfigError
+
+CAP_MARGIN_STEPS = 10  # frames past the environment's own length before the hard cap stops it
+
+
+class FrameLoop:
+    """A frame-stepped benchmark environment behind ``sims.core.loop.LoopEnv``."""
+
+    frame_steps = 1
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.task = env.task
+        self.instruction = env.instruction
+        self.image_size = env.image_size
+        self.frame_rate = float(env.frame_rate)
+        self.control_dt = 1.0 / self.frame_rate
+        self.max_control_steps = int(env.max_steps) + CAP_MARGIN_STEPS
+        self.position_dims = int(env.env_args()["action_layout"]["relative_dims"])
+        self._obs: dict[str, np.ndarray] = {}
+        self._last: tuple[float, bool, bool] = (0.0, False, False)
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self.env.data
+
+    @property
+    def goal(self) -> Goal | None:
+        goal: Goal | None = self.env.goal
+        return goal
+
+    @property
+    def time(self) -> float:
+        return float(self.env.time)
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        self._obs, _ = self.env.reset(seed)
+        self._last = (0.0, False, False)
+        return self._obs
+
+    def observe(self) -> dict[str, np.ndarray]:
+        return self._obs
+
+    def expert_target(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.asarray(self.env.expert_target(), dtype=np.float64)
+
+    def target_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.env.target_bounds()
+        return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+
+    def hold_target(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.asarray(self.env.hold_target(obs), dtype=np.float64)
+
+    def target_error(self, target: np.ndarray) -> float:
+        return float(self.env.target_error(target, self._obs))
+
+    def control_step(self, target: np.ndarray) -> None:
+        self._obs, reward, terminated, truncated, info = self.env.step(target)
+        success = bool(info["success"])
+        self._last = (float(reward), success, bool(terminated or truncated))
+
+    def evaluate(self) -> Outcome:
+        reward, success, done = self._last
+        return Outcome(reward, success, done)
+
+    def tracking(self) -> TrackingStats:
+        stats: TrackingStats = self.env.tracking()
+        return stats
+
+    def physics_state(self) -> np.ndarray:
+        return np.concatenate([self.env.data.qpos, self.env.data.qvel])
+
+    def env_args(self) -> dict[str, Any]:
+        args: dict[str, Any] = self.env.env_args()
+        return args
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def check_frame_env(env: Any) -> None:
+    """A clear error when ``env`` lacks what ``FrameLoop`` needs."""
+    needed = ("reset", "step", "expert_target", "target_bounds", "hold_target", "target_error", "tracking",
+              "env_args", "task", "instruction", "frame_rate", "time", "data", "image_size", "max_steps", "close")
+    missing = [n for n in needed if not hasattr(env, n)]
+    if missing:
+        raise SimConfigError(f"{type(env).__name__} is not a frame-stepped environment: it lacks {missing}")

@@ -1,0 +1,142 @@
+"""Pusher-v5's scripted expert. The scripted expert (``PusherExpert``) reads the object and goal positions. Pusher's
+hand is a fork: a bar across the wrist and two prongs forward, the only parts that
+touch the object. The expert puts the object in the corner between the bar and one
+prong, turned 45° so that the two walls push it along the line to the goal (a single
+wall, frictionless as every contact here is, lets the object slide off it), and pushes
+it there a fixed depth into the contact. Depth matters: the object is nearly massless
+and its contacts are soft, so it moves at a speed set by how far the fork presses into
+it (about 6–8 cm/s at 3.5 cm), and a fork pushed faster passes through it.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from controllers import Arm
+
+FORK_BODY = "r_wrist_roll_link"  # carries the bar (along its y axis) and the prongs (along x)
+PUSH_DEPTH = 0.035  # [m] how far the fork presses into the object while pushing
+APPROACH_GAP = 0.01  # [m] clearance to the object while the fork comes down beside it
+LIFT = 0.12  # [m] the fork comes down from this far above its pushing pose
+TRANSIT_FRAMES, DESCEND_FRAMES = 8, 5  # frames to swing over the object, to come down
+HOLD_RADIUS = 0.03  # [m] the fork stops pressing once the object is this close to the goal
+MAX_TILT = 0.5  # [rad] pitch and roll of the fork allowed before the IK is penalised
+CORNERS = (1, -1)  # which prong (local y = ±offset) the object sits against
+
+
+def _turn(v: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+
+class PusherExpert:
+    """Pushes the object to the goal with the corner of the fork; joint targets by IK.
+
+    Phases: swing (joint-space interpolation, 0.4 s) to a pose ``LIFT`` above the pushing
+    pose, come down beside the object, then push: every frame the fork is posed so that
+    the object sits in its corner ``PUSH_DEPTH`` deep, the corner's bisector along the
+    line from the object to the goal; within ``HOLD_RADIUS`` of the goal it only touches.
+    The pose is solved by bounded least squares on the joint positions (position of the
+    fork, the yaw of its prongs; pitch and roll up to ``MAX_TILT`` are free), warm-started
+    from the last solution so that the arm stays on one IK branch; at reset the corner
+    (of the two) whose pose the arm reaches best is chosen from a few random starts."""
+
+    def __init__(self, model: mujoco.MjModel, arm: Arm) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)  # scratch data for forward kinematics
+        self.body = model.body(FORK_BODY).id
+        self.qpos_idx = arm.qpos_idx
+        self.lo, self.hi = arm.q_min + 0.02, arm.q_max - 0.02
+        fork = [g for g in range(model.ngeom) if model.geom_bodyid[g] == self.body and model.geom_contype[g]]
+        self.bar_radius = float(model.geom_size[fork[0], 0])
+        self.prong_offset = float(max(abs(model.geom_pos[g, 1]) for g in fork))
+        obj = next(g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body("object").id)
+        self.object_radius = float(model.geom_size[obj, 0])
+        self.reset_state(np.zeros(7), 0)
+
+    def reset_state(self, q: np.ndarray, corner: int) -> None:
+        self.q_start, self.q, self.q_above = q.copy(), q.copy(), q.copy()
+        self.corner, self.phase, self.k, self.ik_cost = corner, "swing", 0, 0.0
+
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position and rotation matrix of the fork at joint positions ``q``."""
+        self.data.qpos[self.qpos_idx] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.xpos[self.body].copy(), self.data.xmat[self.body].reshape(3, 3).copy()
+
+    def _residual(self, q: np.ndarray, xy: np.ndarray, axis: np.ndarray, height: float, lift: float) -> np.ndarray:
+        x, rot = self.forward(q)
+        # The bar at the object's mid-height, lower when the prongs tilt up and higher when
+        # they tilt down, so that neither the prong tips reach the table nor the bar rides over.
+        z = height + float(np.clip(-0.05 * rot[2, 0], -0.02, 0.02)) + lift
+        prongs = rot[:, 0]
+        return np.concatenate([
+            10.0 * (x - [xy[0], xy[1], z]),
+            [3.0 * (prongs[0] * axis[1] - prongs[1] * axis[0]), 3.0 * min(0.0, prongs[:2] @ axis)],
+            [3.0 * max(0.0, abs(rot[2, 0]) - MAX_TILT), 3.0 * max(0.0, abs(rot[2, 1]) - MAX_TILT)],
+            [0.1 * rot[2, 0], 0.1 * rot[2, 1]],
+        ])  # fmt: skip
+
+    def solve(self, xy: np.ndarray, axis: np.ndarray, height: float, lift: float = 0.0,
+              starts: list[np.ndarray] | None = None) -> tuple[np.ndarray, float]:  # fmt: skip
+        """Joint positions that put the fork at (``xy``, the bar's height), prongs along ``axis``."""
+        from scipy.optimize import least_squares
+
+        best = None
+        for start in starts or [self.q]:
+            r = least_squares(self._residual, np.clip(start, self.lo, self.hi), bounds=(self.lo, self.hi),
+                              args=(xy, axis, height, lift), max_nfev=200)  # fmt: skip
+            if best is None or r.cost < best.cost:
+                best = r
+        assert best is not None
+        return best.x, float(best.cost)
+
+    def pose(
+        self, obs: dict[str, np.ndarray], depth: float, corner: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(fork position xy, prong direction) with the object ``depth`` into the corner."""
+        obj, goal = obs["object_state"][:2], obs["object_state"][3:5]
+        line = goal - obj
+        u = line / max(float(np.linalg.norm(line)), 1e-9)
+        side = self.corner if corner is None else corner
+        prongs = _turn(u, side * np.pi / 4)  # the corner's bisector along u
+        reach = self.object_radius + self.bar_radius - depth
+        lateral = side * (self.prong_offset - reach)
+        return obj - reach * prongs - lateral * _turn(prongs, np.pi / 2), prongs
+
+    def reset(self, obs: dict[str, np.ndarray], seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        q = obs["joint_states"]
+        height = float(obs["object_state"][2])
+        starts = [q] + [rng.uniform(self.lo, self.hi) for _ in range(8)]
+        options = []
+        for corner in CORNERS:
+            xy, axis = self.pose(obs, -APPROACH_GAP, corner)
+            q_push, cost = self.solve(xy, axis, height, starts=starts)
+            options.append((cost, corner, q_push, xy, axis))
+        cost, corner, q_push, xy, axis = min(options, key=lambda o: o[0])
+        self.reset_state(q, corner)
+        self.ik_cost = cost
+        self.q_above = self.solve(xy, axis, height, LIFT, starts=[q_push])[0]
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Joint targets for this frame."""
+        height = float(obs["object_state"][2])
+        self.k += 1
+        if self.phase == "swing":
+            w = min(1.0, self.k / TRANSIT_FRAMES)
+            self.q = (1 - w) * self.q_start + w * self.q_above
+            if w >= 1 and np.linalg.norm(obs["joint_states"] - self.q_above) < 0.1:
+                self.phase, self.k = "descend", 0
+            return self.q.copy()
+        if self.phase == "descend":
+            lift = max(0.0, LIFT * (1 - self.k / DESCEND_FRAMES))
+            self.q = self.solve(*self.pose(obs, -APPROACH_GAP), height, lift)[0]
+            if lift == 0:
+                self.phase = "push"
+            return self.q.copy()
+        near = np.linalg.norm(obs["object_state"][3:5] - obs["object_state"][:2]) < HOLD_RADIUS
+        self.phase = "hold" if near else "push"
+        self.q = self.solve(*self.pose(obs, -0.005 if near else PUSH_DEPTH), height)[0]
+        return self.q.copy()

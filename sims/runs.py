@@ -1,0 +1,101 @@
+"""``odeplan run`` and ``odeplan collect`` for every suite: environments from the registry,
+drivers from the core, the one closed loop (``sims.core.loop.run_episode``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from odeplan.episode_writer import EpisodeWriter
+from sims import registry
+from sims.core.drivers import POLICIES, ExpertDriver, checkpoint_obs, make_driver, shipped_checkpoint
+from sims.core.loop import EpisodeResult, run_episode, summarise
+from sims.core.recording import record_demos
+from sims.core.video import write_video
+from sims.exceptions import MissingCheckpointError, SimConfigError
+
+
+def default_checkpoint(task: str) -> Path:
+    """The checkpoint odeplan ships for ``task``."""
+    name = registry.shipped_name(task)
+    if name is None:
+        raise MissingCheckpointError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
+    return shipped_checkpoint(name)
+
+
+def run(
+    task: str = "push", policy: str = "planner", episodes: int = 50, seed: int = 1000,
+    checkpoint: str | Path | None = None, mode: str = "sequential", video: str | None = None,
+    progress: bool = True, on_divergence: str = "fault", **planner_kw: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """Closed-loop episodes on seeds ``seed …``; returns the summary with per-episode records.
+    ``tracking_error`` is the environment's own target error (the Panda and Pusher: the largest
+    joint error in rad; Meta-World by its mocap: metres from the hand to its target)."""
+    if policy not in POLICIES:
+        raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
+    task = registry.check_task(task)
+    if checkpoint is None and policy != "expert":
+        checkpoint = default_checkpoint(task)
+    obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
+    camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).prefix != "")
+    if camera and not registry.has_camera(task):
+        raise SimConfigError(f"{task} has no camera here: it runs state models only, without --video")
+    env = registry.make_env(task, image_size=64 if camera else 0)  # state models need no camera
+    results: list[EpisodeResult] = []
+    try:
+        driver, world = make_driver(policy, env, checkpoint, mode, **({"decode": True} if video else {}), **planner_kw)
+        view = registry.make_view(env, world) if video else None
+        bar = tqdm(range(episodes), desc=f"{policy} {task}", disable=not progress)
+        for k in bar:
+            results.append(run_episode(env, driver, seed + k, view=view, on_divergence=on_divergence))
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+        if view is not None:
+            frames = [f for r in results for f in (r.frames + r.frames[-1:] * 10)]
+            if frames:
+                write_video(video or "", frames, fps=view.fps)
+            view.close()
+    finally:
+        env.close()
+    return {
+        "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
+        "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
+        **summarise(results), "video": video, "episodes_detail": [r.record() for r in results],
+    }  # fmt: skip
+
+
+def collect(
+    task: str, episodes: int, out: str | Path, image_size: int = 64, seed: int = 0, keep_failures: bool = False,
+    max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
+    frame_rate: float | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
+    partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
+    failed attempts are skipped unless ``keep_failures``, diverged ones always. ``target_noise``
+    > 0: DART demonstrations (see ``run_episode``), recorded in the file's ``env_args``.
+    ``frame_rate`` [Hz]: the Panda tasks' recording rate (20 by default); benchmark tasks
+    record at their own."""
+    if not (np.isfinite(target_noise) and target_noise >= 0):
+        raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
+    task = registry.check_task(task)
+    if image_size and not registry.has_camera(task):
+        raise SimConfigError(f"{task} has no camera here: collect it with --image-size 0")
+    kw: dict[str, Any] = {}
+    if frame_rate is not None:
+        if registry.suite_of(task).name != "panda":
+            raise SimConfigError(f"{task} records at its own frame rate; leave out --frame-rate (got {frame_rate})")
+        kw["frame_rate"] = frame_rate
+    env = registry.make_env(task, image_size=image_size, **kw)
+    try:
+        env_args = {**env.env_args(), "target_noise": float(target_noise)}
+        writer = EpisodeWriter(out, env_args, {"language_instruction": env.instruction, "task": env.task})
+        driver = ExpertDriver(env)
+
+        def play(k: int) -> EpisodeResult:
+            return run_episode(env, driver, k, record=True, target_noise=target_noise)
+
+        return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, f"collect {task}")
+    finally:
+        env.close()
