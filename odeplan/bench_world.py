@@ -50,6 +50,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "no_stopgrad": ({}, {"stop_gradient": False}),
 }
 
+
 def _train(
     name: str,
     model_kw: dict[str, Any],

@@ -36,9 +36,11 @@ class Suite:
 SUITES = {
     "panda": Suite("panda", "", "sims.panda.suite", ("reach", "push", "pickplace", "drawer")),
     "metaworld": Suite(
-        "metaworld", "metaworld:", "sims.metaworld.suite",
+        "metaworld",
+        "metaworld:",
+        "sims.metaworld.suite",
         ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "door-open-v3", "button-press-v3"),
-    ),  # fmt: skip
+    ),
     # Way (b): the tasks whose scripted policy still succeeds with the hand torque-driven.
     "metaworld-torque": Suite(
         "metaworld-torque", "metaworld-torque:", "sims.metaworld.suite", ("reach-v3", "drawer-open-v3")

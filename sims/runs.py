@@ -22,7 +22,9 @@ def default_checkpoint(task: str) -> Path:
     """The checkpoint odeplan ships for ``task``."""
     name = registry.shipped_name(task)
     if name is None:
-        raise MissingCheckpointError(f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)")
+        raise MissingCheckpointError(
+            f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)"
+        )
     return shipped_checkpoint(name)
 
 

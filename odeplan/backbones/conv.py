@@ -9,7 +9,6 @@ pretrained weights that cannot be had here). Frozen while PT-Flow trains.
 from __future__ import annotations
 
 import hashlib
-
 import math
 from dataclasses import dataclass
 from pathlib import Path

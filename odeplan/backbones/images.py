@@ -21,7 +21,7 @@ from tqdm import tqdm
 from odeplan.backbones.conv import backbone_hash as conv_hash
 from odeplan.backbones.conv import load_backbone
 from odeplan.backbones.dinov2 import Dinov2Backbone, is_dinov2_dir
-from odeplan.data import IMAGE_KEY, episode_frames
+from odeplan.data import episode_frames
 from odeplan.exceptions import UsageError
 
 

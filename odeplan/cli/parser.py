@@ -30,7 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=positive_int, default=200, help="episodes the file should hold")
     p.add_argument("--out", required=True, help="HDF5 file (resumed if it exists)")
     p.add_argument("--image-size", type=image_size_arg, default=64)
-    p.add_argument("--frame-rate", type=rate_arg, default=None, help="[Hz] Panda tasks (20); others record at their own")
+    p.add_argument(
+        "--frame-rate", type=rate_arg, default=None, help="[Hz] Panda tasks (20); others record at their own"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
     p.add_argument(

@@ -18,6 +18,7 @@ from typing import Any
 from sims.exceptions import MissingCheckpointError
 from sims.registry import suite_tasks
 
+
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
     world_steps: int | None = None, head_steps: int | None = None, target_noise: float = 0.0,

@@ -107,8 +107,24 @@ class FrameLoop:
 
 def check_frame_env(env: Any) -> None:
     """A clear error when ``env`` lacks what ``FrameLoop`` needs."""
-    needed = ("reset", "step", "expert_target", "target_bounds", "hold_target", "target_error", "tracking",
-              "env_args", "task", "instruction", "frame_rate", "time", "data", "image_size", "max_steps", "close")
+    needed = (
+        "reset",
+        "step",
+        "expert_target",
+        "target_bounds",
+        "hold_target",
+        "target_error",
+        "tracking",
+        "env_args",
+        "task",
+        "instruction",
+        "frame_rate",
+        "time",
+        "data",
+        "image_size",
+        "max_steps",
+        "close",
+    )
     missing = [n for n in needed if not hasattr(env, n)]
     if missing:
         raise SimConfigError(f"{type(env).__name__} is not a frame-stepped environment: it lacks {missing}")

@@ -48,8 +48,6 @@ class LoopEnv(Protocol):
     """What the closed loop needs of an environment (each suite adapts its own)."""
 
     task: str
-    goal: Goal | None
-    data: mujoco.MjData
     control_dt: float  # [s] one control step
     frame_steps: int  # control steps per frame (the observation and evaluation period)
     max_control_steps: int  # hard cap per episode, independent of data.time
@@ -57,6 +55,10 @@ class LoopEnv(Protocol):
 
     @property
     def time(self) -> float: ...
+    @property
+    def goal(self) -> Goal | None: ...
+    @property
+    def data(self) -> mujoco.MjData: ...
     def reset(self, seed: int) -> dict[str, np.ndarray]: ...
     def observe(self) -> dict[str, np.ndarray]: ...
     def expert_target(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
@@ -213,8 +215,9 @@ def run_episode(
         faults.add(f"episode stopped at its cap of {env.max_control_steps} control steps")
     report = driver.report()
     tracking = env.tracking()
+    duration = guard.last_time if diverged is not None else env.time  # MuJoCo's reset set data.time back
     result = EpisodeResult(
-        seed, success, success_time, env.time, _time.perf_counter() - start,
+        seed, success, success_time, duration, _time.perf_counter() - start,
         float(np.mean(errors)) if errors else 0.0, Counter(tracking.qp_status), tracking.limit_violations,
         faults.count, faults.messages, list(report.get("replan_ms", [])), int(report.get("missed_deadlines", 0)),
         diverged, step, frames, float(episode_return),

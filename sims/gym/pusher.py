@@ -73,7 +73,9 @@ class PusherEnv:
         import gymnasium as gym
 
         if image_size:
-            raise SimConfigError(f"Pusher is state-only here (no camera of its own); got image_size {image_size}, expected 0")
+            raise SimConfigError(
+                f"Pusher is state-only here (no camera of its own); got image_size {image_size}, expected 0"
+            )
         with tempfile.TemporaryDirectory() as tmp:
             xml = Path(tmp) / "pusher_odeplan.xml"
             xml.write_text(pusher_xml())

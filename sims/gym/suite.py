@@ -13,7 +13,9 @@ SHIPPED = {"gym:Pusher-v5": "pusher"}
 
 def check_task(task: str) -> str:
     if task.removeprefix(PREFIX) not in TASKS or not task.startswith(PREFIX):
-        raise UnknownTaskError(f"unknown Gymnasium task {task!r}; expected one of {', '.join(PREFIX + t for t in TASKS)}")
+        raise UnknownTaskError(
+            f"unknown Gymnasium task {task!r}; expected one of {', '.join(PREFIX + t for t in TASKS)}"
+        )
     return task
 
 

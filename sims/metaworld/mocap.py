@@ -49,7 +49,6 @@ GOAL_SETTLE_STEPS = 5  # steps the expert keeps acting after success before the 
 MAX_STEPS = 500  # Meta-World's own episode length (6.25 s at 80 Hz)
 
 
-
 def _environments() -> dict[str, Any]:
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS

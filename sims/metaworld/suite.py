@@ -18,7 +18,9 @@ def check_task(task: str) -> str:
         if task.startswith(prefix):
             check_name(MOCAP + task.removeprefix(prefix))
             return task
-    raise UnknownTaskError(f"unknown Meta-World task {task!r}; expected metaworld:<task>-v3 or metaworld-torque:<task>-v3")
+    raise UnknownTaskError(
+        f"unknown Meta-World task {task!r}; expected metaworld:<task>-v3 or metaworld-torque:<task>-v3"
+    )
 
 
 def has_camera(task: str) -> bool:

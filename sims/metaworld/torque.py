@@ -51,7 +51,6 @@ IK_MARGIN = 0.05  # [rad] inside each joint range
 CATCH_UP = 0.015  # [m] the hand this close to its target before the gripper may close
 
 
-
 class TorqueSawyerEnv(MetaWorldEnv):
     """A Meta-World task with the Sawyer torque-driven by the QP tracker."""
 

@@ -131,7 +131,9 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     data = tmp_path / "reach.hdf5"
     collect("reach", 4, data, image_size=16, progress=False)
     train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
-    monkeypatch.setitem(train_module.SIZES, "ci", train_module.SizePreset(8, 1, 32, 4, 4, 1))  # a few steps: the plumbing, not quality
+    monkeypatch.setitem(
+        train_module.SIZES, "ci", train_module.SizePreset(8, 1, 32, 4, 4, 1)
+    )  # a few steps: the plumbing, not quality
     out = tmp_path / "world.json"
     argv = ["bench", "world-model", "--data", str(data), "--backbone", str(tmp_path / "conv"), "--lr", "1e-3"]
     assert main([*argv, "--out", str(tmp_path / "bw"), "--json", str(out), "--quiet"]) == 0

@@ -9,8 +9,9 @@ import pytest
 
 pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
+from sims.core.frame_env import FrameLoop
+from sims.core.loop import run_episode
 from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
-from sims.external import run_episode
 from sims.metaworld.mocap import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, task_names
 
 
@@ -97,7 +98,7 @@ class _Faulty:
 def test_closed_loop_never_raises_on_a_faulty_driver(fail):
     env = MetaWorldEnv("metaworld:reach-v3", image_size=0, max_steps=30)
     try:
-        result = run_episode(env, _Faulty(fail), seed=0)
+        result = run_episode(FrameLoop(env), _Faulty(fail), seed=0)
     finally:
         env.close()
     assert result.faults == 30 and not result.success and result.duration == pytest.approx(30 * env.dt)
@@ -152,8 +153,8 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
 
 
 def test_merging_files_of_other_layouts_is_refused(tmp_path):
-    from sims.runs import collect
     from odeplan.episode_writer import merge_files
+    from sims.runs import collect
 
     collect("reach", 1, tmp_path / "panda.hdf5", image_size=0, progress=False)
     collect("metaworld:reach-v3", 1, tmp_path / "mw.hdf5", image_size=0, progress=False)

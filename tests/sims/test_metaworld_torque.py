@@ -7,10 +7,13 @@ import pytest
 
 pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
+from sims.core.drivers import ExpertDriver
+from sims.core.frame_env import FrameLoop
+from sims.core.loop import run_episode
 from sims.exceptions import InvalidActionError, UnknownTaskError
-from sims.external import ExpertDriver, check_task, run_episode
 from sims.metaworld.mocap import MetaWorldEnv
 from sims.metaworld.torque import TORQUE_LIMITS, TorqueSawyerEnv
+from sims.registry import check_task
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +47,8 @@ def test_after_the_reset_the_motors_carry_the_arm_from_where_the_mocap_put_it(re
 
 def test_the_scripted_policy_reaches_torque_driven_within_every_limit(reach):
     for seed in (1000, 1001):
-        result = run_episode(reach, ExpertDriver(reach), seed)
+        loop = FrameLoop(reach)
+        result = run_episode(loop, ExpertDriver(loop), seed)
         assert result.success and result.time_to_success is not None
         assert result.limit_violations == 0 and result.faults == 0
         # OSQP runs out of iterations on a few steps in a thousand here (2 of 5770 over four

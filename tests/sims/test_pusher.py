@@ -36,13 +36,13 @@ def test_tracker_reaches_joint_targets_within_the_control_range_and_the_joint_ra
         obs, reward, terminated, truncated, _ = pusher.step(target)
         returns.append(reward)
     assert np.max(np.abs(obs["joint_states"] - target)) < 0.05
-    assert pusher.limit_violations == 0 and not terminated and not truncated
-    assert set(pusher.qp_status) <= {"solved", "solved (unconstrained)"}
+    assert pusher.tracking().limit_violations == 0 and not terminated and not truncated
+    assert set(pusher.tracking().qp_status) <= {"solved", "solved (unconstrained)"}
     assert np.isfinite(pusher.episode_return) and pusher.episode_return == pytest.approx(sum(returns))
     beyond = np.full(7, 10.0)  # far outside every joint range: clipped, and the arm stays inside
     for _ in range(EPISODE_FRAMES - 40):
         _, _, _, truncated, _ = pusher.step(beyond)
-    assert truncated and pusher.limit_violations == 0
+    assert truncated and pusher.tracking().limit_violations == 0
     with pytest.raises(InvalidActionError, match="7 finite joint positions"):
         pusher.step(np.zeros(8))
 
@@ -59,9 +59,9 @@ def test_fast_swings_into_the_ends_of_the_ranges_stay_inside_them(pusher):
             if frame % 10 == 0:
                 target = np.where(rng.random(7) < 0.5, arm.q_min - 1.0, arm.q_max + 1.0)
             pusher.step(target)
-        steps += sum(pusher.qp_status.values())
-        fallbacks += sum(n for status, n in pusher.qp_status.items() if status.startswith("fallback"))
-        violations += pusher.limit_violations
+        steps += sum(pusher.tracking().qp_status.values())
+        fallbacks += sum(n for status, n in pusher.tracking().qp_status.items() if status.startswith("fallback"))
+        violations += pusher.tracking().limit_violations
     assert violations == 0
     assert fallbacks < 0.02 * steps
 
@@ -75,16 +75,19 @@ def test_the_scripted_expert_pushes_the_object_to_the_goal(pusher):
             obs, _, terminated, truncated, info = pusher.step(pusher.expert_target())
         assert truncated and not terminated
         assert info["success"] and pusher.object_to_goal() < 0.03 < start
-        assert pusher.limit_violations == 0
+        assert pusher.tracking().limit_violations == 0
         goal = pusher.goal.state["object_state"]  # the goal observation is where the expert ends
         assert np.linalg.norm(goal[:2] - goal[3:5]) < 0.05
 
 
 @pytest.mark.slow
 def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
-    from sims.external import ExpertDriver, run_episode
+    from sims.core.drivers import ExpertDriver
+    from sims.core.frame_env import FrameLoop
+    from sims.core.loop import run_episode
 
-    results = [run_episode(pusher, ExpertDriver(pusher), seed) for seed in range(2000, 2012)]
+    loop = FrameLoop(pusher)
+    results = [run_episode(loop, ExpertDriver(loop), seed) for seed in range(2000, 2012)]
     assert sum(r.success for r in results) >= 11
     assert all(r.limit_violations == 0 and r.faults == 0 and r.env_return is not None for r in results)
 
@@ -146,8 +149,8 @@ def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp
     # swings over the object (its first frames, a fixed joint-space path), both files hold
     # the same targets although the arm went elsewhere.
     np.testing.assert_allclose(a.actions[:7], b.actions[:7], atol=1e-9)
-    with pytest.raises(ValueError, match="benchmark tasks"):
-        collect("push", 1, tmp_path / "panda.hdf5", image_size=0, progress=False, target_noise=0.01)
+    with pytest.raises(ValueError, match="standard deviation"):
+        collect("gym:Pusher-v5", 1, tmp_path / "bad.hdf5", image_size=0, progress=False, target_noise=-0.01)
 
 
 def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(tmp_path):

@@ -8,10 +8,10 @@ import h5py
 import numpy as np
 import pytest
 
-from sims import EpisodeFileError
-from sims.runs import collect
 from odeplan.data import Episode, EpisodeReader
 from odeplan.episode_writer import EpisodeWriter
+from sims import EpisodeFileError
+from sims.runs import collect
 
 
 def fake_episode(t: int, seed: int, rng: np.random.Generator) -> Episode:

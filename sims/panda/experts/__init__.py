@@ -26,5 +26,13 @@ def make_expert(env: PandaEnv, frame_rate: float = 20.0) -> Expert:
     return expert(env, frame_rate)
 
 
-__all__ = ["EXPERTS", "DrawerExpert", "Expert", "PickPlaceExpert", "PushExpert", "ReachExpert", "Waypoint",
-           "make_expert"]
+__all__ = [
+    "EXPERTS",
+    "DrawerExpert",
+    "Expert",
+    "PickPlaceExpert",
+    "PushExpert",
+    "ReachExpert",
+    "Waypoint",
+    "make_expert",
+]

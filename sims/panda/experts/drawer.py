@@ -6,7 +6,6 @@ import numpy as np
 
 from sims.panda.experts.base import CLOSED, HANDLE_OPEN, Expert, Waypoint, near
 
-
 ABOVE_HANDLE = np.array([0.0, 0.0, 0.08])  # [m]
 PULL = np.array([-0.06, 0.0, 0.0])  # [m] lead of the pull waypoint, toward the robot
 
