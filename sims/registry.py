@@ -64,7 +64,14 @@ def suite_of(task: str) -> Suite:
 
 def check_task(task: str) -> str:
     """``task``'s canonical name; ``UnknownTaskError`` saying what exists otherwise."""
-    name: str = suite_of(task).load().check_task(task)
+    suite = suite_of(task)
+    try:
+        name: str = suite.load().check_task(task)
+    except UnknownTaskError as err:
+        if suite.prefix:
+            raise
+        others = "metaworld:<task>-v3, metaworld-torque:<task>-v3 or gym:Pusher-v5"
+        raise UnknownTaskError(f"{err} (the Panda tasks), or a task of another suite: {others}") from None
     return name
 
 

@@ -31,7 +31,7 @@ from sims.core.goal import Goal
 from sims.core.recording import EpisodeBuffer
 from sims.core.tracked_step import TrackingStats
 from sims.core.video import View
-from sims.exceptions import DivergedError, SimConfigError
+from sims.exceptions import DivergedError, InvalidActionError, SimConfigError
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ def checked_target(
     try:
         target = np.asarray(driver.target(t), dtype=np.float64)
         if target.shape != lo.shape or not np.all(np.isfinite(target)):
-            raise ValueError(f"targets must be {lo.size} finite values, got {target}")
+            raise InvalidActionError(f"targets must be {lo.size} finite values, got {target}")
         return np.clip(target, lo, hi)
     except Exception as err:
         faults.error("target", t, err)

@@ -13,7 +13,7 @@ SHIPPED = {"push": "push", "pickplace": "pickplace"}
 
 def check_task(task: str) -> str:
     if task not in TASKS:
-        raise UnknownTaskError(f"unknown Panda task {task!r}; expected one of {', '.join(TASKS)}")
+        raise UnknownTaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
     return task
 
 

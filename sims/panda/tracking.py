@@ -19,7 +19,7 @@ import numpy as np
 from controllers import ControllerError, QPTracker, TrackerConfig, TrackingTarget
 from sims.core.faults import DivergenceGuard
 from sims.core.tracked_step import TrackedStep
-from sims.exceptions import SimConfigError
+from sims.exceptions import InvalidActionError, SimConfigError
 from sims.panda import scene
 from sims.panda.env import PandaEnv
 from sims.panda.robot import panda_tracker
@@ -77,11 +77,11 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
         try:
             a = np.asarray(action, dtype=np.float64)
             if a.shape != (8,):
-                raise ControllerError(f"action must have shape (8,), got {a.shape}")
+                raise InvalidActionError(f"action must have shape (8,), got {a.shape}")
             target = TrackingTarget(a[:7].copy(), gripper=float(a[7]))
             self.tracker.check_target(target)
             return target, None
-        except (ControllerError, ValueError, TypeError, IndexError) as err:
+        except (ControllerError, InvalidActionError, ValueError, TypeError, IndexError) as err:
             return None, f"bad target: {err}"
 
     def control_step(self, target: TrackingTarget | None, why: str = "no target") -> None:

@@ -111,6 +111,45 @@ def test_no_joint_passes_its_limit_in_simulation(panda_model, frac, target):
     assert worst >= 0.0, f"a joint went {-worst:.4f} rad past its limit"
 
 
+BACKENDS = {
+    "osqp": (TrackerConfig(), 1e-4),  # OSQP's own tolerance (eps 1e-5 on the scaled problem)
+    "osqp_no_shortcut": (TrackerConfig(unconstrained_shortcut=False), 1e-4),
+    "qp:daqp": (TrackerConfig(solver="qp:daqp"), 1e-9),  # an active-set solver: exact
+    "qp:osqp": (TrackerConfig(solver="qp:osqp"), 1e-4),
+}
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_the_qp_itself_respects_the_torque_limits_before_any_clip(panda_model, backend):
+    """The torques the QP plans, M q̈ + h from its own q̈, stay within the limits to the solver's
+    tolerance over warm-started closed-loop trajectories toward random far targets; the final
+    clip of the command only ever removes solver round-off. Counted: the steps the limits
+    were active on (the test must load them) and the steps the clip changed by more than that."""
+    config, tolerance = BACKENDS[backend]
+    arm = panda_arm(panda_model)
+    data = mujoco.MjData(panda_model)
+    data.qpos[:7], data.qpos[7:9] = HOME, 0.04
+    mujoco.mj_forward(panda_model, data)
+    tracker = QPTracker(arm, config)
+    rng = np.random.default_rng(0)
+    steps = active = clipped = 0
+    for _ in range(6):
+        target = np.clip(HOME + rng.uniform(-1.5, 1.5, 7), arm.q_min - 0.3, arm.q_max + 0.3)
+        for _ in range(150):
+            mujoco.mj_step1(panda_model, data)
+            state = arm.read_state(data)
+            cmd = tracker.command(state, TrackingTarget(target, gripper=0.04))
+            assert cmd.ok, cmd.status
+            planned = np.abs(state.mass_matrix @ cmd.qdd + state.bias) / arm.tau_max
+            steps += 1
+            active += bool(np.max(planned) > 1 - 1e-3)
+            clipped += bool(np.max(planned) > 1 + tolerance)
+            tracker.apply(cmd, data)
+            mujoco.mj_step2(panda_model, data)
+    assert active >= 0.05 * steps, f"the torque limits were active on {active} of {steps} steps only"
+    assert clipped == 0, f"{clipped} of {steps} steps needed the clip beyond the solver's tolerance"
+
+
 def _osqp_rows(problem: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The stacked problem in OSQP's form: rows [A; I], bounds [l, lb], [u, ub]."""
     n = problem.n
