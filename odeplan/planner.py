@@ -23,6 +23,8 @@ Times are in seconds; τ = t / horizon_s.
 
 from __future__ import annotations
 
+import math
+
 import time as _time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -45,7 +47,8 @@ class PlannerConfig:
     subgoals to feature tokens (for videos; costs a decoder pass); open_loop: the baseline
     that integrates one latent trajectory from the first observation of an episode
     (``open_loop_horizon_s`` long) and later reads its subgoals off that trajectory, the
-    head still seeing the measured proprioception."""
+    head still seeing the measured proprioception; extra_latency_s [s]: charged to every plan
+    on top of its measured compute time (a slower computer, a network hop to a GPU)."""
 
     replan_dtau: float = 0.05
     method: str | None = None
@@ -55,8 +58,11 @@ class PlannerConfig:
     decode: bool = False
     open_loop: bool = False
     open_loop_horizon_s: float = 12.0
+    extra_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.extra_latency_s) and self.extra_latency_s >= 0):
+            raise UsageError(f"extra_latency_s must be a finite time >= 0 [s], got {self.extra_latency_s}")
         if not 0 < self.replan_dtau <= 1:
             raise UsageError(f"replan_dtau must be in (0, 1], got {self.replan_dtau}")
         if (self.step is not None and self.step <= 0) or self.blend_s < 0:
@@ -188,8 +194,8 @@ class Planner:
                 plan = self._open_loop_plan(observation, time, shift)
             else:
                 plan = self.plan(observation, time=time, shift_s=shift)
-            delay = plan.timing_ms["total"] / 1e3
-            self.latencies_ms.append(plan.timing_ms["total"])
+            delay = plan.timing_ms["total"] / 1e3 + self.config.extra_latency_s
+            self.latencies_ms.append(delay * 1e3)
             self.latency_s = delay if self.replans == 0 else 0.8 * self.latency_s + 0.2 * delay
             self.replans += 1
             if self.active is None:  # the first plan of an episode: nothing to follow meanwhile
@@ -205,6 +211,8 @@ class Planner:
             self.next_replan = time + self.period_s if self.replans == 1 else self.next_replan + self.period_s
             if self.next_replan <= time:  # fell behind: the next plan is one period from now
                 self.next_replan = time + self.period_s
+            if self.pending is not None:  # one computer plans: the next plan starts once this one is done
+                self.next_replan = max(self.next_replan, self.pending.ready)
             self._activate(time)
         assert self.active is not None
         return self.active

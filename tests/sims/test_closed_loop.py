@@ -116,3 +116,27 @@ def test_recording_through_the_loop_matches_the_episode(push_env):
     assert len(episode) == round(result.duration * 20) + 1
     np.testing.assert_allclose(np.diff(episode.timestamps), 0.05, atol=1e-9)
     assert episode.dones[-1] and not episode.dones[:-2].any()
+
+
+@pytest.mark.parametrize("extra_s", [0.0, 0.2])
+def test_plan_latency_through_the_real_planner_is_charged_to_simulated_time(push_env, extra_s):
+    """The shipped Push planner with a delay injected on top of its compute time: its plans take
+    effect that much later, past the replanning period (0.125 s) every plan after the first
+    misses its deadline and the next one starts only once the last is done (so plans still
+    take effect rather than each being overtaken by the next); without the delay (compute of a
+    few ms) none misses."""
+    from sims.core.drivers import make_driver, shipped_checkpoint
+
+    driver, _ = make_driver("planner", push_env, shipped_checkpoint("push"), "velocity", extra_latency_s=extra_s)
+    with short(push_env, 1.0):
+        result = run_episode(push_env, driver, 1000)
+    planner = driver.planner
+    assert result.faults == 0 and min(result.replan_ms) >= extra_s * 1e3
+    if extra_s:
+        assert 4 <= len(result.replan_ms) < 8
+        assert result.missed_deadlines == len(result.replan_ms) - 1  # the first plan has no deadline
+        active = planner.active
+        assert active.time > 0.5  # a late plan took effect,
+        assert active.ready == pytest.approx(active.time + active.timing_ms["total"] / 1e3 + extra_s)  # this late
+    else:
+        assert len(result.replan_ms) == 8 and result.missed_deadlines == 0  # one plan per 0.125 s
