@@ -24,7 +24,6 @@ Times are in seconds; τ = t / horizon_s.
 from __future__ import annotations
 
 import math
-
 import time as _time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
