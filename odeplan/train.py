@@ -188,18 +188,43 @@ class Trainer:
             "step": self.step,
         }
 
-    def save(self, directory: Path | None = None) -> Path:
+    def rank_states(self) -> list[dict[str, Any]]:
+        """Every process's random state (its sample generator and torch's), gathered on all
+        ranks: a collective under torchrun, so every rank calls it at the same step."""
+        own = {"numpy": _rng_state(self.rng), "torch": torch.get_rng_state().tolist()}
+        if self.world_size == 1:
+            return [own]
+        import torch.distributed as dist
+
+        states: list[Any] = [None] * self.world_size
+        dist.all_gather_object(states, own)
+        return states
+
+    def save(self, directory: Path | None = None, ranks: list[dict[str, Any]] | None = None) -> Path:
+        """Weights, optimiser and schedules, and the random state of each process (``ranks``,
+        from ``rank_states``; this process's own when None)."""
         tensors, groups = checkpoint.flatten_optimizer(self.optimizer)
         tensors["rng.torch"] = torch.get_rng_state()
-        config = {**self.config_dict(), "optimizer_groups": groups, "numpy_rng": _rng_state(self.rng)}
+        ranks = ranks or [{"numpy": _rng_state(self.rng), "torch": torch.get_rng_state().tolist()}]
+        config = {**self.config_dict(), "optimizer_groups": groups, "numpy_rng": _rng_state(self.rng),
+                  "rank_rng": ranks}  # fmt: skip
         return checkpoint.save(directory or self.out / "checkpoint", config, self.model.state_dict(), tensors)
 
     def resume(self, directory: Path) -> None:
+        """Continue exactly where the checkpoint was written: each process takes back its own
+        random state, so a resumed multi-process run draws the samples it would have drawn."""
         config, weights, state = checkpoint.load(directory, train_state=True)
         self.model.load_state_dict(weights)
         checkpoint.restore_optimizer(self.optimizer, state, config["optimizer_groups"])
-        torch.set_rng_state(state["rng.torch"])
-        self.rng.bit_generator.state = config["numpy_rng"]
+        ranks = config.get("rank_rng") or [{"numpy": config["numpy_rng"], "torch": state["rng.torch"].tolist()}]
+        if len(ranks) != self.world_size and self.world_size > 1:
+            raise UsageError(
+                f"{directory} was written by {len(ranks)} training process(es); resume it with "
+                f"--nproc_per_node {len(ranks)} (this run has {self.world_size}), or start afresh"
+            )
+        own = ranks[self.rank] if self.rank < len(ranks) else ranks[0]
+        torch.set_rng_state(torch.tensor(own["torch"], dtype=torch.uint8))
+        self.rng.bit_generator.state = own["numpy"]
         self.step = int(config["step"])
 
     # --- training -----------------------------------------------------------------
@@ -238,6 +263,7 @@ class Trainer:
         ]
         if writer:
             self.out.mkdir(parents=True, exist_ok=True)
+            _truncate_log(log_path, self.step)  # rows logged after the checkpoint by a killed run
             new = not log_path.exists()
             log_file = log_path.open("a", newline="")
             log = csv.DictWriter(log_file, fieldnames=fields)
@@ -256,15 +282,35 @@ class Trainer:
                         row = {k: terms[k] for k in fields if k in terms}
                         log.writerow({**row, "step": self.step, "seconds": time.perf_counter() - start})
                         log_file.flush()
-                if writer and self.step % self.config.checkpoint_every == 0:
-                    self.save()
+                if self.step % self.config.checkpoint_every == 0 or self.step == self.config.steps:
+                    ranks = self.rank_states()  # every rank, at the same step
+                    if writer:
+                        self.save(ranks=ranks)
         finally:
             bar.close()
             if writer:
-                if self.step > 0:
+                if self.step > 0 and self.step < self.config.steps:  # interrupted: keep what was done
                     self.save()
                 log_file.close()
         return terms
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop the rows of ``path`` past ``step`` (atomically), so a run resumed from a checkpoint
+    older than its last log rows (a hard kill in between) does not log those steps twice."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if len(rows) < 2:
+        return
+    kept = [rows[0]] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
+    if len(kept) == len(rows):
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        csv.writer(f).writerows(kept)
+    os.replace(tmp, path)
 
 
 def _rng_state(rng: np.random.Generator) -> dict[str, Any]:

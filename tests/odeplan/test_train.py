@@ -31,7 +31,8 @@ def synthetic_episodes(n: int = 6, t: int = 40, seed: int = 0):
 def make_trainer(tmp_path, steps=6, **train) -> Trainer:
     episodes, stamps = synthetic_episodes()
     backbone = StateBackbone(("x",), np.zeros(4), np.ones(4))
-    config = TrainConfig(steps=steps, batch_episodes=4, warmup=2, log_every=1, checkpoint_every=1000, **train)
+    config = TrainConfig(**{"steps": steps, "batch_episodes": 4, "warmup": 2, "log_every": 1, "checkpoint_every": 1000,
+                            **train})  # fmt: skip
     return Trainer(
         ModelConfig(tokens=(1, 4), latent_dim=16, heads=2, depth=1, velocity_hidden=32),
         LossConfig(),
@@ -88,3 +89,35 @@ def test_first_order_target_scale_stays_bounded_over_training(tmp_path):
         ratios.append(trainer.train_step()["zdot_over_zvar"])
     early, late = np.median(ratios[20:60]), np.median(ratios[-40:])
     assert late < 5 * early and late < 1.0 and max(ratios) < 1e3, (early, late, max(ratios))
+
+
+def test_a_resume_after_a_hard_kill_logs_every_step_once(tmp_path):
+    """A run killed (SIGKILL: no clean-up) at step 17, its last checkpoint at step 10 and its
+    log already at 17: resumed, it trains 11…20 again and the log holds each step once."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = f"""
+import os, signal, sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_train import make_trainer
+trainer = make_trainer(__import__("pathlib").Path({str(tmp_path)!r}), steps=20, checkpoint_every=10)
+step = trainer.train_step
+def killed_at_17():
+    if trainer.step == 17:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return step()
+trainer.train_step = killed_at_17
+trainer.run(progress=False)
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == -9, result.stderr[-2000:]
+    logged = [int(r.split(",")[0]) for r in (tmp_path / "log.csv").read_text().splitlines()[1:]]
+    assert logged[-1] == 17  # the log ran ahead of the checkpoint
+    resumed = make_trainer(tmp_path, steps=20, checkpoint_every=10)
+    resumed.resume(tmp_path / "checkpoint")
+    assert resumed.step == 10
+    resumed.run(progress=False)
+    logged = [int(r.split(",")[0]) for r in (tmp_path / "log.csv").read_text().splitlines()[1:]]
+    assert logged == list(range(1, 21))
