@@ -32,6 +32,24 @@ class CheckpointError(OdeplanError):
     """A checkpoint that is missing, of another format, or of another format version."""
 
 
+def source_commit() -> str | None:
+    """The git commit of the odeplan source that runs (None outside a git checkout): what a
+    checkpoint or a manifest records as the code that made it."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = out.stdout.strip()
+    if out.returncode != 0 or len(commit) != 40:
+        return None
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                           text=True, timeout=10).stdout.strip()  # fmt: skip
+    return commit + ("+changes" if dirty else "")
+
+
 def save(
     directory: str | Path,
     config: dict[str, Any],
@@ -50,7 +68,7 @@ def save(
         save_file(
             {k: v.detach().contiguous().cpu() for k, v in train_state.items()}, str(tmp / "train_state.safetensors")
         )
-    payload = {"format": kind, "format_version": FORMAT_VERSION, **config}
+    payload = {"format": kind, "format_version": FORMAT_VERSION, "source_commit": source_commit(), **config}
     (tmp / "config.json").write_text(json.dumps(payload, indent=2) + "\n")
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)

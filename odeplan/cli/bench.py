@@ -47,7 +47,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     root = args.out or f"runs/{args.suite}"
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
-        demos=args.demos, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
+        demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
         target_noise=args.target_noise,
     )  # fmt: skip
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
@@ -98,6 +98,14 @@ def _bench_replan(args: argparse.Namespace) -> int:
     return 0
 
 
+WORLD_MODEL_DEMOS = {"ci": 40, "default": 100}  # Push episodes bench world-model collects by --size
+
+
+def world_model_demos(args: argparse.Namespace) -> int:
+    """How many Push episodes ``bench world-model`` collects without --data: --demos, or by --size."""
+    return int(args.demos) if args.demos is not None else WORLD_MODEL_DEMOS[args.size]
+
+
 def _bench_world(args: argparse.Namespace) -> int:
     from odeplan.bench_world import VARIANTS, bench_world_model
 
@@ -107,8 +115,8 @@ def _bench_world(args: argparse.Namespace) -> int:
     if data is None:  # collect Push demonstrations first
         from sims.runs import collect
 
-        episodes = {"ci": 40, "default": 100}[args.size]
-        data = str(Path(args.out or "runs/bench_world") / "push_state.hdf5")
+        episodes = world_model_demos(args)
+        data = str(Path(args.out or "runs/bench_world") / f"push_state_{episodes}.hdf5")
         collect("push", episodes, data, image_size=0, progress=not args.quiet)
     result = bench_world_model(
         data, args.size, out=args.out, progress=not args.quiet, lr=args.lr or 1e-4, backbone_dir=args.backbone

@@ -27,8 +27,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "
-        f"({summary['successes']}/{summary['attempts']} expert successes this run)"
+        f"({summary['successes']}/{summary['attempts']} expert successes this run, {summary['diverged']} diverged)"
     )
+    write_json(args.json, summary)
     return 0 if summary["episodes"] >= args.episodes else 1
 
 

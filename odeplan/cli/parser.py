@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="std of noise on the executed targets' positions (rad or m), held per frame; clean targets recorded",
     )
+    p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
@@ -72,7 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="suite: make missing checkpoints (collect, train, train-idm) at this size",
     )
-    p.add_argument("--demos", type=positive_int, default=200, help="suite --prepare: demonstrations per task")
+    p.add_argument(
+        "--demos",
+        type=positive_int,
+        default=None,
+        help="suite --prepare: demonstrations per task (200); world-model: Push episodes collected (ci 40, default 100)",
+    )
     p.add_argument(
         "--target-noise",
         type=float,

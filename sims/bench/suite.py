@@ -38,6 +38,7 @@ def train_checkpoint(
     world_steps: int | None = None, head_steps: int | None = None,
 ) -> Path:  # fmt: skip
     """World model and heads on ``data`` into ``folder`` (skipping what exists); ``folder/ck``."""
+    from odeplan.checkpoint import source_commit
     from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
     from odeplan.train import train_world_model
     from odeplan.world import ODEWorld
@@ -55,6 +56,11 @@ def train_checkpoint(
         (ck / dst).mkdir(parents=True, exist_ok=True)
         for name in ("config.json", "model.safetensors"):
             shutil.copyfile(src / "checkpoint" / name, ck / dst / name)
+    manifest = {
+        "data": str(data), "size": size, "lr": lr, "mode": mode, "world_steps": world_steps, "head_steps": head_steps,
+        "made_by": "odeplan bench suite --prepare (sims.bench.suite.train_checkpoint)", "commit": source_commit(),
+    }  # fmt: skip
+    (ck / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return ck
 
 

@@ -98,6 +98,12 @@ def test_collect_records_expert_episodes_and_resumes(tmp_path):
     assert ep.obs["agentview_rgb"].shape[1:] == (16, 16, 3) and ep.actions.shape[1] == 8
     np.testing.assert_allclose(np.diff(ep.timestamps), 0.05, atol=1e-9)
     assert ep.dones[-1] == 1 and ep.success and "agentview_rgb" in ep.goal
+    # the same file with other settings is refused, and nothing in it is lost
+    for settings, named in (({"image_size": 0}, "env_kwargs"), ({"image_size": 16, "frame_rate": 10.0}, "frame_rate"),
+                            ({"image_size": 16, "target_noise": 0.01}, "target_noise")):  # fmt: skip
+        with pytest.raises(EpisodeFileError, match=f"other settings .*{named}"):
+            collect("reach", 4, path, progress=False, **settings)
+    assert len(EpisodeReader(path)) == 3
     assert reader.env_args["env_name"] == "reach" and reader.env_args["frame_rate"] == 20.0
 
 
