@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--demos",
         type=positive_int,
         default=None,
-        help="suite --prepare: demonstrations per task (200); world-model: Push episodes to collect (ci 40, default 100)",
+        help="suite --prepare: demos per task (200); world-model: Push episodes to collect (ci 40, default 100)",
     )
     p.add_argument(
         "--target-noise",
