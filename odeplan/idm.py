@@ -64,9 +64,14 @@ class ActionLayout:
             raise UsageError(f"action layout needs dim ≥ 1 and 0 ≤ relative_dims ≤ dim, got {self}")
 
     @staticmethod
-    def of_file(env_args: Mapping[str, object]) -> ActionLayout:
-        """The layout a demonstration file records (the Panda default when it records none)."""
+    def of_file(env_args: Mapping[str, object], dim: int | None = None, anchor: str = "joint_states") -> ActionLayout:
+        """The layout a demonstration file records. One that records none: the Panda default for
+        the project's own files (``type`` 'odeplan'); otherwise (a robomimic or LIBERO file,
+        whose actions are commands of ``dim`` values) every value absolute, none relative
+        (``anchor``: a key its observations have)."""
         raw = env_args.get("action_layout")
+        if raw is None and env_args.get("type") not in (None, "odeplan") and dim is not None:
+            return ActionLayout(dim=dim, relative_to=anchor, relative_dims=0)
         if raw is None:
             return ActionLayout()
         if not isinstance(raw, Mapping):
@@ -100,8 +105,12 @@ class IDMConfig:
     goal: bool = True
     method: str = "rk4"
     step: float = 0.125
+    proprio_keys: tuple[str, ...] = PROPRIO_KEYS
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "proprio_keys", tuple(self.proprio_keys))  # JSON gives a list
+        if not self.proprio_keys:
+            raise UsageError("proprio_keys must name at least one observation key")
         if self.mode not in MODES:
             raise UsageError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.subgoals < 1 or self.spacing <= 0 or self.single_tau <= 0:
@@ -179,12 +188,15 @@ class InverseDynamics(nn.Module):
         return {n: getattr(self, n).tolist() for n in names}
 
 
-def proprio(obs: Mapping[str, np.ndarray]) -> np.ndarray:
-    """The proprioception the head sees: joint positions and finger positions, (..., 9)."""
-    missing = [k for k in PROPRIO_KEYS if k not in obs]
+def proprio(obs: Mapping[str, np.ndarray], keys: tuple[str, ...] = PROPRIO_KEYS) -> np.ndarray:
+    """The proprioception the head sees, ``keys`` concatenated (by default the joint and finger
+    positions, (..., 9))."""
+    missing = [k for k in keys if k not in obs]
     if missing:
-        raise UsageError(f"observation lacks {missing}; the inverse-dynamics head needs {list(PROPRIO_KEYS)}")
-    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=-1)
+        raise UsageError(
+            f"observation lacks {missing}; the inverse-dynamics head reads {list(keys)} (keys here: {sorted(obs)})"
+        )
+    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in keys], axis=-1)
 
 
 def context_features(config: IDMConfig, s: torch.Tensor, goal: torch.Tensor) -> list[torch.Tensor]:
@@ -240,21 +252,25 @@ def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress
     from odeplan.data import EpisodeReader
 
     reader = EpisodeReader(path)
-    layout = ActionLayout.of_file(reader.env_args)
+    layout: ActionLayout | None = None
     xs, ys, ps = [], [], []
     for episode in tqdm(reader.episodes(), total=len(reader), desc="plans", disable=not progress):
-        if not episode.goal:
-            raise UsageError(f"{path}: episode {episode.seed} has no goal observation; record goals to train a head")
+        if layout is None:
+            layout = ActionLayout.of_file(reader.env_args, episode.actions.shape[1], config.proprio_keys[0])
+        # A file without goals (robomimic, LIBERO): each demonstration's last frame, where it succeeded.
+        goal = episode.goal or {k: v[-1] for k, v in episode.obs.items()}
         s = world.tokens(episode.obs)
-        g = world.tokens({k: v[None] for k, v in episode.goal.items()})
+        g = world.tokens({k: v[None] for k, v in goal.items()})
         feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
-        p = proprio(episode.obs)
+        p = proprio(episode.obs, config.proprio_keys)
         xs.append(np.concatenate([feats.numpy(), p], axis=1))
         ps.append(p)
         if episode.actions.shape[1] != layout.dim:
             raise UsageError(f"{path}: actions have {episode.actions.shape[1]} values, its layout says {layout.dim}")
         ref = layout.reference(episode.obs)
         ys.append(labels(episode.actions, episode.timestamps, ref, config.taus * world.horizon_s))
+    if layout is None:
+        raise UsageError(f"{path} holds no episodes")
     return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps),
             "layout": dataclasses.asdict(layout)}  # fmt: skip
 

@@ -152,7 +152,7 @@ class Planner:
             if g.shape[0] != 1:
                 raise UsageError(f"{g.shape[0]} goals for {s.shape[0]} observations")
             g = g.expand(s.shape[0], *g.shape[1:])
-        p = torch.from_numpy(proprio(observation)).reshape(s.shape[0], -1)
+        p = torch.from_numpy(proprio(observation, self.idm.config.proprio_keys)).reshape(s.shape[0], -1)
         encoded = _time.perf_counter()
         shift = shift_s / self.world.horizon_s
         feats, latents = plan_features(self.world, self.idm.config, s, g, shift)
@@ -165,7 +165,9 @@ class Planner:
                 decoded = self.world.model.decode(latents.flatten(0, 1), anchors).view(b, n, *s.shape[1:])
         decoded_at = _time.perf_counter()
         with torch.inference_mode():
-            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(s.shape[0], -1)
+            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(
+                s.shape[0], self.idm.layout.relative_dims
+            )
             targets = self.idm.targets(torch.cat([feats, p], dim=1), ref).numpy().astype(np.float64)
         end = _time.perf_counter()
         taus = shift + self.idm.config.taus
@@ -239,13 +241,15 @@ class Planner:
         taus = np.concatenate([[now], now + ahead])
         index = np.clip(np.round(taus / (grid[1] - grid[0])).astype(int), 0, len(grid) - 1)
         latents = z[:, index]
-        p = torch.from_numpy(proprio(observation)).reshape(z.shape[0], -1)
+        p = torch.from_numpy(proprio(observation, self.idm.config.proprio_keys)).reshape(z.shape[0], -1)
         with torch.inference_mode():
             assert self.goal is not None
             goal = self.goal.expand(z.shape[0], *self.goal.shape[1:])
             context = context_features(cfg, self.world.tokens(observation), goal)
             x = torch.cat([*context, latents.flatten(1), p], dim=1)
-            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(z.shape[0], -1)
+            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(
+                z.shape[0], self.idm.layout.relative_dims
+            )
             targets = self.idm.targets(x, ref).numpy().astype(np.float64)
         total = (_time.perf_counter() - start) * 1e3
         timing = {"encode": 0.0, "integrate": 0.0, "decode": 0.0, "inverse_dynamics": total, "total": total}

@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
+from odeplan.data import IMAGE_KEY
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler
 from odeplan.ptflow.loss import objective_loss
@@ -337,9 +338,13 @@ def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
+    state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY,
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
-    checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0)."""
+    checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
+    ``state_keys``: the observation keys a state model reads (the Panda layout's by default:
+    any file's own, a robomimic or LIBERO one, needs no conversion); ``image_key``: the key of
+    the camera frames a pixel model reads."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
@@ -351,9 +356,9 @@ def train_world_model(
 
         if not backbone_dir:
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
-        backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress)
+        backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
-        backbone, episodes, stamps = state_episodes(data)
+        backbone, episodes, stamps = state_episodes(data, state_keys)
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
     held_out = max(1, len(episodes) // 10)

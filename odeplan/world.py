@@ -17,6 +17,7 @@ import torch
 
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
+from odeplan.data import IMAGE_KEY
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import ModelConfig, PTFlow
 from odeplan.solvers import Field, integrate
@@ -32,7 +33,8 @@ def _signed(field: Field, sign: float) -> Field:
 @dataclass
 class ODEWorld:
     """model, backbone; horizon_s [s] (τ = t / horizon_s); the ODE method and step;
-    objective: 'discrete' models step frame by frame (``frame_tau`` long) instead."""
+    objective: 'discrete' models step frame by frame (``frame_tau`` long) instead;
+    image_key: the observation key of the camera frames an image backbone reads."""
 
     model: PTFlow
     backbone: Any  # StateBackbone, ConvBackbone or Dinov2Backbone
@@ -41,6 +43,7 @@ class ODEWorld:
     step: float = 0.05
     objective: str = "first_order"
     frame_tau: float = 0.02
+    image_key: str = IMAGE_KEY
 
     @staticmethod
     def load(directory: str | Path, method: str = "rk4", step: float = 0.05) -> ODEWorld:
@@ -63,7 +66,8 @@ class ODEWorld:
         horizon = float(config["train"]["horizon_s"])
         objective = config["loss"].get("objective", "first_order")
         frame_tau = float(config.get("frame_s", 0.05)) / horizon
-        return ODEWorld(model, backbone, horizon, method, step, objective, frame_tau)
+        image_key = str(config["backbone"].get("image_key", IMAGE_KEY))
+        return ODEWorld(model, backbone, horizon, method, step, objective, frame_tau, image_key)
 
     def tokens(self, observation: Mapping[str, np.ndarray]) -> torch.Tensor:
         """Feature tokens (B, N, C) of observations with a leading batch (or time) axis, or of
@@ -71,7 +75,7 @@ class ODEWorld:
         if isinstance(self.backbone, StateBackbone):
             s = self.backbone.encode(observation)
             return s.unsqueeze(0) if s.ndim == 2 else s
-        key = "agentview_rgb"
+        key = self.image_key
         if key not in observation:
             raise UsageError(
                 f"this world model reads images: the observation lacks {key!r} (keys: {sorted(observation)})"

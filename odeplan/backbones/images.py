@@ -21,7 +21,7 @@ from tqdm import tqdm
 from odeplan.backbones.conv import backbone_hash as conv_hash
 from odeplan.backbones.conv import load_backbone
 from odeplan.backbones.dinov2 import Dinov2Backbone, is_dinov2_dir
-from odeplan.data import episode_frames
+from odeplan.data import IMAGE_KEY, episode_frames
 from odeplan.exceptions import UsageError
 
 
@@ -55,12 +55,14 @@ def backbone_hash(net: Any, directory: str | Path) -> str:
 
 
 def pixel_episodes(
-    data: str | Path, backbone_dir: str | Path, progress: bool = False
+    data: str | Path, backbone_dir: str | Path, progress: bool = False, image_key: str = IMAGE_KEY
 ) -> tuple[Any, list[np.ndarray], list[np.ndarray]]:
-    """(backbone, tokens per episode (T, N, C) float32, timestamps), cached next to ``data``."""
+    """(backbone, tokens per episode (T, N, C) float32, timestamps), cached next to ``data``;
+    ``image_key``: the observation key of the frames."""
     net = load_image_backbone(backbone_dir)
-    cache = Path(str(data) + ".features") / f"{backbone_hash(net, backbone_dir)}.npz"
-    frames, stamps = episode_frames(data)
+    suffix = "" if image_key == IMAGE_KEY else f"-{image_key}"
+    cache = Path(str(data) + ".features") / f"{backbone_hash(net, backbone_dir)}{suffix}.npz"
+    frames, stamps = episode_frames(data, image_key)
     if cache.exists():
         with np.load(cache) as f:
             if len(f.files) == len(frames):
@@ -79,22 +81,23 @@ def pixel_episodes(
 
 
 def image_training_set(
-    data: str | Path, backbone_dir: str | Path, progress: bool = False
+    data: str | Path, backbone_dir: str | Path, progress: bool = False, image_key: str = IMAGE_KEY
 ) -> tuple[PixelBackboneRef, list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
     """What training on image features needs: the checkpoint's record of the backbone, the
     cached tokens and timestamps per episode, and the frames themselves when the backbone
     can decode (for PSNR and SSIM; None for DINOv2, scored in feature space only)."""
-    net, tokens, stamps = pixel_episodes(data, backbone_dir, progress=progress)
-    frames = episode_frames(data)[0] if net.has_decoder else None
-    return PixelBackboneRef(backbone_dir, net), tokens, stamps, frames
+    net, tokens, stamps = pixel_episodes(data, backbone_dir, progress=progress, image_key=image_key)
+    frames = episode_frames(data, image_key)[0] if net.has_decoder else None
+    return PixelBackboneRef(backbone_dir, net, image_key), tokens, stamps, frames
 
 
 class PixelBackboneRef:
     """What a PT-Flow checkpoint records of its frozen image backbone: its kind, where it is
     and which weights (a hash), so that loading finds the same one."""
 
-    def __init__(self, directory: str | Path, net: Any | None = None) -> None:
+    def __init__(self, directory: str | Path, net: Any | None = None, image_key: str = IMAGE_KEY) -> None:
         self.directory = Path(directory)
+        self.image_key = image_key
         self.kind = backbone_kind(directory)
         self.net = net if net is not None else load_image_backbone(directory, self.kind)
         self.hash = backbone_hash(self.net, directory)
@@ -104,7 +107,7 @@ class PixelBackboneRef:
         return tuple(self.net.tokens)
 
     def state_dict(self) -> dict[str, object]:
-        return {"directory": str(self.directory.resolve()), "hash": self.hash}
+        return {"directory": str(self.directory.resolve()), "hash": self.hash, "image_key": self.image_key}
 
 
 def load_recorded_backbone(recorded: dict[str, Any]) -> Any:

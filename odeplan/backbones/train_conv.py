@@ -18,16 +18,16 @@ from tqdm import tqdm
 
 from odeplan import checkpoint
 from odeplan.backbones.conv import ConvBackbone, ConvConfig, image_loss, psnr
-from odeplan.data import episode_frames
+from odeplan.data import IMAGE_KEY, episode_frames
 
 
 def train_backbone(
     data: str | Path, out: str | Path, config: ConvConfig | None = None, steps: int = 3000, batch: int = 32,
-    lr: float = 1e-3, seed: int = 0, progress: bool = True,
+    lr: float = 1e-3, seed: int = 0, progress: bool = True, image_key: str = IMAGE_KEY,
 ) -> dict[str, float]:  # fmt: skip
     """Train on the frames of ``data`` (the last tenth of the episodes held out); returns the
     held-out PSNR [dB] and writes the checkpoint to ``out``."""
-    frames, _ = episode_frames(data)
+    frames, _ = episode_frames(data, image_key)
     config = config or ConvConfig(image_size=int(frames[0].shape[1]))
     held = max(1, len(frames) // 10)
     train = np.concatenate(frames[:-held])

@@ -24,6 +24,14 @@ def task_name(text: str) -> str:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def key_list(text: str) -> tuple[str, ...]:
+    """Comma-separated observation keys, e.g. ``robot0_joint_pos,robot0_eef_pos,object``."""
+    keys = tuple(k.strip() for k in text.split(",") if k.strip())
+    if not keys:
+        raise argparse.ArgumentTypeError(f"expected comma-separated observation keys, got {text!r}")
+    return keys
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

@@ -41,7 +41,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train_world_model(
         args.data, args.out, size=args.size, steps=args.steps, lr=args.lr, seed=args.seed, obs=args.obs,
         backbone_dir=args.backbone, jvp=args.jvp, stop_gradient=not args.no_stop_gradient, resume=args.resume,
-        progress=not args.quiet, normalise_velocity=args.normalise_velocity,
+        progress=not args.quiet, normalise_velocity=args.normalise_velocity, state_keys=args.state_keys,
+        image_key=args.image_key,
     )  # fmt: skip
     if result is None:  # under torchrun only rank 0 evaluates and writes
         return 0
@@ -57,10 +58,10 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     from odeplan.backbones.train_conv import train_backbone
     from odeplan.data import episode_frames
 
-    size = int(episode_frames(args.data)[0][0].shape[1])
+    size = int(episode_frames(args.data, args.image_key)[0][0].shape[1])
     result = train_backbone(
         args.data, args.out, ConvConfig(image_size=size, channels=args.channels), steps=args.steps, seed=args.seed,
-        progress=not args.quiet,
+        progress=not args.quiet, image_key=args.image_key,
     )  # fmt: skip
     print(f"{args.out}: held-out reconstruction PSNR {result['ae_psnr']:.2f} dB")
     return 0
@@ -83,7 +84,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     pixels = not isinstance(world.backbone, StateBackbone)
     with torch.inference_mode():
         if pixels:
-            tokens = [world.backbone.encode(torch.from_numpy(e.obs["agentview_rgb"])).numpy() for e in episodes]
+            tokens = [world.backbone.encode(torch.from_numpy(e.obs[world.image_key])).numpy() for e in episodes]
         else:
             tokens = [world.backbone.encode(e.obs).numpy() for e in episodes]
     states, ts = tokens[args.episode], stamps[args.episode]
@@ -94,7 +95,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     elif pixels:
         with torch.inference_mode():
             decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
-        real = episodes[args.episode].obs["agentview_rgb"][nearest]
+        real = episodes[args.episode].obs[world.image_key][nearest]
         first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
     else:
         first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
@@ -120,9 +121,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from odeplan.backbones.images import pixel_episodes
         from odeplan.data import episode_frames
 
-        _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint))
+        _, episodes, stamps = pixel_episodes(args.data, world_backbone_dir(args.checkpoint), image_key=world.image_key)
         if world.backbone.has_decoder:
-            frames = episode_frames(args.data)[0]
+            frames = episode_frames(args.data, world.image_key)[0]
     else:
         from odeplan.data import EpisodeReader
 
@@ -165,8 +166,9 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
 
     world = ODEWorld.load(args.world)
     config = IDMConfig(
-        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step
-    )
+        mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step,
+        **({"proprio_keys": args.state_keys} if args.state_keys else {}),
+    )  # fmt: skip
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
     print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))

@@ -6,7 +6,16 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from odeplan.cli.args import TASK_CHOICES, TASK_HELP, image_size_arg, positive_float, positive_int, rate_arg, task_name
+from odeplan.cli.args import (
+    TASK_CHOICES,
+    TASK_HELP,
+    image_size_arg,
+    key_list,
+    positive_float,
+    positive_int,
+    rate_arg,
+    task_name,
+)
 from odeplan.cli.bench import cmd_bench
 from odeplan.cli.commands import (
     cmd_collect,
@@ -101,6 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--size", choices=("ci", "default"), default="default")
     p.add_argument("--steps", type=positive_int, default=None, help="override the size's step count")
+    p.add_argument(
+        "--state-keys",
+        type=key_list,
+        default=None,
+        help="state: observation keys the model reads, comma-separated (default joint_states,gripper_states,"
+        "ee_pos,object_state; a robomimic file: robot0_joint_pos,robot0_eef_pos,object, …)",
+    )
+    p.add_argument("--image-key", default="agentview_rgb", help="pixels: the observation key of the camera frames")
     p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")
@@ -128,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="backbone checkpoint folder")
     p.add_argument("--steps", type=positive_int, default=3000)
     p.add_argument("--channels", type=positive_int, default=32)
+    p.add_argument("--image-key", default="agentview_rgb", help="the observation key of the camera frames")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train_backbone)
@@ -151,6 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-observation", action="store_true", help="the head sees the plan, not s_t")
     p.add_argument("--no-goal", action="store_true", help="the head sees the plan without the goal's tokens")
     p.add_argument("--step", type=positive_float, default=0.125, help="the planning ODE solver's step in τ")
+    p.add_argument(
+        "--state-keys",
+        type=key_list,
+        default=None,
+        help="the proprioception the head reads, comma-separated (default joint_states,gripper_states; "
+        "a robomimic file: robot0_joint_pos,robot0_gripper_qpos)",
+    )
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
