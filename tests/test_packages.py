@@ -30,3 +30,8 @@ def test_controllers_import_no_torch_and_no_other_project_package():
 def test_odeplan_and_its_cli_import_neither_sims_nor_controllers_at_import_time():
     loaded = _modules_after("import odeplan, odeplan.cli")
     assert not {"sims", "controllers"} & loaded
+
+
+def test_importing_odeplan_loads_no_torch_until_a_model_is_asked_for():
+    assert "torch" not in _modules_after("import odeplan, odeplan.cli")
+    assert "torch" in _modules_after("import odeplan; odeplan.Planner")
