@@ -66,4 +66,25 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'odeplan' has no attribute {name!r}")
 
 
-__all__ = ["OdeplanError", "UsageError", "__version__", *_PUBLIC]
+__all__ = [
+    "Episode",
+    "EpisodeReader",
+    "EpisodeWriter",
+    "IDMConfig",
+    "IDMTrainConfig",
+    "LossConfig",
+    "ModelConfig",
+    "ODEWorld",
+    "OdeplanError",
+    "Plan",
+    "Planner",
+    "PlannerConfig",
+    "TrainConfig",
+    "Trainer",
+    "UsageError",
+    "__version__",
+    "integrate",
+    "load_idm",
+    "train_idm",
+    "train_world_model",
+]

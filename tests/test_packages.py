@@ -35,3 +35,9 @@ def test_odeplan_and_its_cli_import_neither_sims_nor_controllers_at_import_time(
 def test_importing_odeplan_loads_no_torch_until_a_model_is_asked_for():
     assert "torch" not in _modules_after("import odeplan, odeplan.cli")
     assert "torch" in _modules_after("import odeplan; odeplan.Planner")
+
+
+def test_odeplan_all_lists_every_lazily_exported_name():
+    import odeplan
+
+    assert set(odeplan._PUBLIC) <= set(odeplan.__all__)
