@@ -93,6 +93,7 @@ def bench_suite(
         for policy in ("planner", "bc", "expert"):
             r = run(task, policy, episodes, seed, None if policy == "expert" else ck, mode, progress=progress)
             row[policy] = r["success_rate"]
+            row[f"{policy}_diverged"] = r["diverged"]
             if "return_mean" in r:  # the environment's own return, beside success (Pusher)
                 row[f"{policy}_return"] = r["return_mean"]
             if policy == "planner":

@@ -64,7 +64,7 @@ def task_names() -> list[str]:
     return [PREFIX + name for name in _environments()]
 
 
-def check_task(task: str) -> str:
+def metaworld_name(task: str) -> str:
     """The Meta-World name of ``metaworld:<name>``; a clear error for an unknown one."""
     name = task.removeprefix(PREFIX)
     known = _environments()
@@ -83,7 +83,7 @@ class MetaWorldEnv:
     def __init__(self, task: str, image_size: int = 64, max_steps: int = MAX_STEPS) -> None:
         from metaworld.policies import ENV_POLICY_MAP
 
-        self.name = check_task(task)
+        self.name = metaworld_name(task)
         self.task = PREFIX + self.name
         self.env = _environments()[self.name]()
         self.env._partially_observable = False  # the goal position is part of the observation

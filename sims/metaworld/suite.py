@@ -12,11 +12,11 @@ SHIPPED: dict[str, str] = {}  # no Meta-World checkpoint ships
 
 
 def check_task(task: str) -> str:
-    from sims.metaworld.mocap import check_task as check_name
+    from sims.metaworld.mocap import metaworld_name
 
     for prefix in (TORQUE, MOCAP):
         if task.startswith(prefix):
-            check_name(MOCAP + task.removeprefix(prefix))
+            metaworld_name(MOCAP + task.removeprefix(prefix))
             return task
     raise UnknownTaskError(
         f"unknown Meta-World task {task!r}; expected metaworld:<task>-v3 or metaworld-torque:<task>-v3"

@@ -37,7 +37,7 @@ from controllers import Arm, QPTracker, TrackerConfig, TrackingTarget
 from sims.core.render import Renderer
 from sims.core.tracked_step import TrackedStep, TrackingStats
 from sims.exceptions import InvalidActionError
-from sims.metaworld.mocap import CAMERA, MetaWorldEnv, check_task
+from sims.metaworld.mocap import CAMERA, MetaWorldEnv, metaworld_name
 
 PREFIX = "metaworld-torque:"
 JOINTS = tuple(f"right_j{i}" for i in range(7))
@@ -55,7 +55,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
     """A Meta-World task with the Sawyer torque-driven by the QP tracker."""
 
     def __init__(self, task: str, image_size: int = 0, kp: float = 400.0) -> None:
-        name = check_task("metaworld:" + task.removeprefix(PREFIX))
+        name = metaworld_name("metaworld:" + task.removeprefix(PREFIX))
         super().__init__("metaworld:" + name, image_size=0)
         self.task = PREFIX + name
         env = self.env

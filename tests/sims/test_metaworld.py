@@ -12,7 +12,7 @@ pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 from sims.core.frame_env import FrameLoop
 from sims.core.loop import run_episode
 from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
-from sims.metaworld.mocap import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, check_task, task_names
+from sims.metaworld.mocap import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, metaworld_name, task_names
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +26,9 @@ def test_every_metaworld_task_is_named_and_unknown_ones_get_a_hint():
     names = task_names()
     assert len(names) == 50 and "metaworld:drawer-open-v3" in names
     with pytest.raises(UnknownTaskError, match=r"unknown Meta-World task 'metaworld:pushh-v3'"):
-        check_task("metaworld:pushh-v3")
+        metaworld_name("metaworld:pushh-v3")
     with pytest.raises(UnknownTaskError, match=r"did you mean .*metaworld:drawer-open-v3"):
-        check_task("metaworld:drawer-v3")
+        metaworld_name("metaworld:drawer-v3")
 
 
 def test_seeds_reproduce_the_scene_and_differ_between_them(push):
