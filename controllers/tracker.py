@@ -216,7 +216,7 @@ class QPTracker:
         if validate:
             self.arm.check_state(state)
             self.check_target(target)
-        if not (is_finite(state.q) and is_finite(state.qd) and is_finite(state.bias)):
+        if not math.isfinite(float(state.q @ state.q + state.qd @ state.qd + state.bias @ state.bias)):
             return self.fallback(state, "non-finite state (a diverged simulation?)")
         grip = self.gripper_force(state, target.gripper)
         if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:

@@ -24,6 +24,9 @@ WATCHED_WARNINGS = (
 )
 
 
+_WATCHED = np.array([int(w) for w in WATCHED_WARNINGS])
+
+
 class FaultLog:
     """Counted faults of one episode; the text of the first ``MAX_FAULT_MESSAGES``."""
 
@@ -43,26 +46,27 @@ class FaultLog:
 
 class DivergenceGuard:
     """Detects diverged physics in one ``MjData``; ``start`` at the beginning of each episode,
-    ``check`` after each step (None while all is well, else what happened)."""
+    ``check`` after each step (None while all is well, else what happened). A few µs a step."""
 
     def __init__(self) -> None:
         self.last_time = 0.0
-        self.counts = [0] * len(WATCHED_WARNINGS)
+        self.counts = np.zeros(len(WATCHED_WARNINGS), dtype=np.int64)
 
     def start(self, data: mujoco.MjData) -> None:
         self.last_time = float(data.time)
-        self.counts = [int(data.warning[w].number) for w in WATCHED_WARNINGS]
+        self.counts = np.asarray(data.warning.number)[_WATCHED].astype(np.int64)
 
     def check(self, data: mujoco.MjData) -> str | None:
-        for k, w in enumerate(WATCHED_WARNINGS):
-            number = int(data.warning[w].number)
-            if number > self.counts[k]:
-                self.counts[k] = number
-                name = mujoco.mjtWarning(w).name.removeprefix("mjWARN_")
-                return (
-                    f"MuJoCo warned {name} (index {int(data.warning[w].lastinfo)}) after {self.last_time:.3f} s "
-                    "of simulated time and reset the state"
-                )
+        numbers = np.asarray(data.warning.number)[_WATCHED]
+        if (numbers > self.counts).any():
+            k = int(np.argmax(numbers > self.counts))
+            self.counts = numbers.astype(np.int64)
+            w = WATCHED_WARNINGS[k]
+            name = mujoco.mjtWarning(w).name.removeprefix("mjWARN_")
+            return (
+                f"MuJoCo warned {name} (index {int(data.warning[w].lastinfo)}) after {self.last_time:.3f} s "
+                "of simulated time and reset the state"
+            )
         now = float(data.time)
         if now < self.last_time:
             return f"simulated time went back from {self.last_time:.3f} s to {now:.3f} s (the state was reset)"
@@ -73,5 +77,5 @@ class DivergenceGuard:
 
 
 def _finite(value: np.ndarray) -> bool:
-    flat = np.ravel(value)
-    return math.isfinite(float(flat @ flat))
+    """Every entry of the 1-D ``value`` finite (one dot product: NaN and inf propagate)."""
+    return math.isfinite(float(value @ value))

@@ -84,7 +84,7 @@ class PandaLoop:
 
     def control_step(self, target: np.ndarray) -> None:
         self._obs = None
-        self.tracking_env.control_step(TrackingTarget(target[:7], gripper=float(target[7])))
+        self.tracking_env.control_step(TrackingTarget(target[:7], gripper=float(target[7])), watch=False)
 
     def evaluate(self) -> Outcome:
         reward, terminated, truncated, _ = self.env.evaluate()

@@ -64,6 +64,7 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
         self.metadata = {**base.metadata, "render_fps": self.frame_rate}
         self.stats = FrameStats()
         self.diverged: str | None = None
+        self._ctrl = np.zeros(8)
 
     def reset(self, **kwargs: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         self.tracked.reset()
@@ -84,13 +85,17 @@ class TargetTracking(gym.Wrapper[dict[str, np.ndarray], np.ndarray, dict[str, np
         except (ControllerError, InvalidActionError, ValueError, TypeError, IndexError) as err:
             return None, f"bad target: {err}"
 
-    def control_step(self, target: TrackingTarget | None, why: str = "no target") -> None:
-        """One tracked control step (2 ms) toward ``target``; None holds safely."""
+    def control_step(self, target: TrackingTarget | None, why: str = "no target", watch: bool = True) -> None:
+        """One tracked control step (2 ms) toward ``target``; None holds safely. ``watch``:
+        check for diverged physics (a caller with a guard of its own skips it)."""
         base = self.base
         base.begin_control_step()
         cmd = self.tracked.command(base.data, target, why)
-        base.end_control_step(np.concatenate([cmd.torques, [cmd.gripper_force]]))
-        if self.diverged is None:
+        ctrl = self._ctrl
+        ctrl[:7] = cmd.torques
+        ctrl[7] = cmd.gripper_force
+        base.end_control_step(ctrl)
+        if watch and self.diverged is None:
             self.diverged = self.guard.check(base.data)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
