@@ -125,7 +125,7 @@ class Planner:
 
     def reset(self, goal: Mapping[str, np.ndarray] | None = None) -> None:
         """Forget the previous plan (a new episode); ``goal`` is the goal observation."""
-        self.goal = None if goal is None else self.world.tokens(goal)
+        self.goal: torch.Tensor | None = None if goal is None else self.world.tokens(goal)
         self.active: Plan | None = None
         self.pending: Plan | None = None
         self.next_replan = -np.inf
@@ -182,6 +182,11 @@ class Planner:
         return Plan(time, times, taus, latents, targets, timing, decoded, ready=time)
 
     # --- receding horizon ---------------------------------------------------------
+    def set_goal(self, goal: Mapping[str, np.ndarray]) -> None:
+        """A new goal observation mid-episode: the plan in force (and one being computed) runs
+        on until the next replan, which plans toward the new goal."""
+        self.goal = self.world.tokens(goal)
+
     def due(self, time: float) -> bool:
         """Whether a new plan is due at ``time`` [s]."""
         return time >= self.next_replan - 1e-9

@@ -18,6 +18,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _bench_suite(args)
     if args.what == "replan":
         return _bench_replan(args)
+    if args.what == "robust":
+        return _bench_robust(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -60,6 +62,30 @@ def _bench_suite(args: argparse.Namespace) -> int:
                for task, r in result["tasks"].items() if "expert_return" in r]  # fmt: skip
     if returns:
         print(table(returns, ["task", "planner return", "behaviour cloning return", "expert return"]))
+    write_json(args.json, result)
+    return 0
+
+
+def _bench_robust(args: argparse.Namespace) -> int:
+    from sims.bench.robust import bench_robust
+
+    result = bench_robust(
+        args.task or "push", args.policy, args.mode, args.checkpoint, args.disturbances, args.episodes, args.seed,
+        args.scale, args.video_failures, progress=not args.quiet,
+    )  # fmt: skip
+    nominal = result["nominal"]
+    rows = [["nominal", nominal["success_rate"], 1.0, nominal["time_to_success_s"], nominal["limit_violations"],
+             nominal["faults"], nominal["diverged"], nominal["missed_deadlines"]]]  # fmt: skip
+    for name, r in result["disturbances"].items():
+        if not r["applicable"]:
+            rows.append([name, "n/a", "", "", "", "", "", ""])
+            continue
+        rows.append([name, r["success_rate"], r["ratio_to_nominal"], r["time_to_success_s"], r["limit_violations"],
+                     r["faults"], r["diverged"], r["missed_deadlines"]])  # fmt: skip
+    print(f"{result['policy']} on {result['task']}, {result['episodes']} seeds from {result['seed']}, "
+          f"magnitudes × {result['scale']:g}")  # fmt: skip
+    print(table(rows, ["disturbance", "success", "ratio to nominal", "time to success s", "limit violations",
+                       "faults", "diverged", "missed deadlines"]))  # fmt: skip
     write_json(args.json, result)
     return 0
 

@@ -54,9 +54,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite")
-    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite"))
-    p.add_argument("--task", choices=TASK_CHOICES, default=None, help="sim: the task (push); experts: one task")
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust")
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust"))
+    p.add_argument("--task", type=task_name, default=None,
+                   help="sim: the task (push); experts: one task; replan, robust: the task (push)")  # fmt: skip
+    p.add_argument("--policy", choices=("planner", "bc", "expert"), default="planner", help="robust: who drives")
+    p.add_argument("--seed", type=int, default=1000, help="robust: seed of the first episode")
+    p.add_argument(
+        "--disturbances",
+        default=None,
+        help="robust: comma-separated, of noise, stale, displace, shove, late, goal, brightness (default: all "
+        "but brightness)",
+    )
+    p.add_argument("--scale", type=positive_float, default=1.0, help="robust: times the default magnitudes")
+    p.add_argument("--video-failures", default=None, help="robust: a folder for a video of each failed episode")
     p.add_argument("--steps", type=positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")

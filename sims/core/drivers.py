@@ -30,6 +30,7 @@ class Driver(Protocol):
     def target(self, time: float) -> np.ndarray: ...
     def report(self) -> dict[str, Any]: ...
     def defer(self, time: float) -> None: ...
+    def set_goal(self, goal: Goal) -> None: ...
 
 
 class ExpertDriver:
@@ -62,6 +63,9 @@ class ExpertDriver:
     def defer(self, time: float) -> None:
         self.next = time + self.period
 
+    def set_goal(self, goal: Goal) -> None:
+        pass  # the expert reads the goal (a target region, a plate) from the state it observes
+
 
 class PlannerDriver:
     """An ``odeplan.Planner`` (ODEWorld plans, or the behaviour-cloning head)."""
@@ -87,6 +91,10 @@ class PlannerDriver:
 
     def defer(self, time: float) -> None:
         self.planner.next_replan = time + self.planner.period_s
+
+    def set_goal(self, goal: Goal) -> None:
+        """A new goal; the plan in force runs on until the next replan."""
+        self.planner.set_goal(goal.observation())
 
     def preview(self) -> Any:
         """The plan in force, for videos."""

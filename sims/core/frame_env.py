@@ -101,6 +101,30 @@ class FrameLoop:
         args: dict[str, Any] = self.env.env_args()
         return args
 
+    # --- what disturbances need (the environment's own, where it has them) ----------
+    def observation_units(self) -> dict[str, tuple[str, ...]]:
+        """The kind of quantity of every observed value, by the project's observation names."""
+        kinds = {"joint_states": "joint_rad", "joint_vel": "joint_vel", "gripper_states": "gripper_m",
+                 "ee_pos": "ee_m", "object_state": "object_m"}  # fmt: skip
+        return {k: (kinds[k],) * int(np.size(v)) for k, v in self._obs.items() if k in kinds}
+
+    def disturbable(self) -> set[str]:
+        what: set[str] = set(getattr(self.env, "disturbable", lambda: set())())
+        return what
+
+    def displace_object(self, offset: np.ndarray) -> bool:
+        moved = bool(self.env.displace_object(offset))
+        self._obs = self.env.observe()
+        return moved
+
+    def move_goal(self, offset: np.ndarray) -> Goal | None:
+        goal: Goal | None = self.env.move_goal(offset)
+        self._obs = self.env.observe()
+        return goal
+
+    def shove_body(self) -> int:
+        return int(self.env.shove_body())
+
     def close(self) -> None:
         self.env.close()
 

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from odeplan.data import Episode
+from sims.core.disturbances import Disturbance
 from sims.core.drivers import Driver
 from sims.core.faults import DivergenceGuard, FaultLog
 from sims.core.goal import Goal
@@ -70,6 +71,12 @@ class LoopEnv(Protocol):
     def tracking(self) -> TrackingStats: ...
     def physics_state(self) -> np.ndarray: ...
     def close(self) -> None: ...
+    # what disturbances need (``sims.core.disturbances``)
+    def observation_units(self) -> dict[str, tuple[str, ...]]: ...
+    def disturbable(self) -> set[str]: ...
+    def displace_object(self, offset: np.ndarray) -> bool: ...
+    def move_goal(self, offset: np.ndarray) -> Goal | None: ...
+    def shove_body(self) -> int: ...
 
 
 @dataclass
@@ -91,6 +98,7 @@ class EpisodeResult:
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
     env_return: float = 0.0  # the sum of the environment's reward over frames
     episode: Episode | None = field(default=None, repr=False)  # the recording, when asked for
+    events: list[str] = field(default_factory=list)  # what the disturbance did, and when
 
     def record(self) -> dict[str, Any]:
         lat = np.asarray(self.replan_ms)
@@ -112,6 +120,7 @@ class EpisodeResult:
             "replan_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "missed_deadlines": self.missed_deadlines,
             "return": self.env_return,
+            "events": self.events,
         }
 
 
@@ -146,7 +155,7 @@ ON_DIVERGENCE = ("fault", "raise")
 
 def run_episode(
     env: LoopEnv, driver: Driver, seed: int, *, view: View | None = None, record: bool = False,
-    target_noise: float = 0.0, on_divergence: str = "fault",
+    target_noise: float = 0.0, on_divergence: str = "fault", disturbance: Disturbance | None = None,
 ) -> EpisodeResult:  # fmt: skip
     """One closed-loop episode from ``seed``; never raises on a driver or tracker fault.
 
@@ -155,7 +164,18 @@ def run_episode(
     ``target_noise`` > 0: the executed target is the driver's plus Gaussian noise of that
     standard deviation on its position dimensions, drawn once per frame, while the clean
     target is recorded (DART); ``on_divergence``: 'fault' ends a diverged episode as a failed
-    one, 'raise' raises ``DivergedError``."""
+    one, 'raise' raises ``DivergedError``; ``disturbance``: what goes wrong during the episode
+    (``sims.core.disturbances``; the same for every policy on the same seed)."""
+    disturbance = disturbance or Disturbance()
+    disturbance.check(env)
+    with disturbance.driver(driver) as disturbed:
+        return _run_episode(env, disturbed, seed, view, record, target_noise, on_divergence, disturbance)
+
+
+def _run_episode(
+    env: LoopEnv, driver: Driver, seed: int, view: View | None, record: bool, target_noise: float,
+    on_divergence: str, disturbance: Disturbance,
+) -> EpisodeResult:  # fmt: skip
     if on_divergence not in ON_DIVERGENCE:
         raise SimConfigError(f"on_divergence must be one of {ON_DIVERGENCE}, got {on_divergence!r}")
     if not (np.isfinite(target_noise) and target_noise >= 0):
@@ -163,6 +183,8 @@ def run_episode(
     obs = env.reset(seed)
     if env.goal is None:
         raise SimConfigError(f"{env.task}: reset set no goal")
+    disturbance.reset(env, seed)
+    seen = disturbance.observe(obs, env.time)
     start = _time.perf_counter()
     guard = DivergenceGuard()
     guard.start(env.data)
@@ -170,9 +192,14 @@ def run_episode(
     lo, hi = env.target_bounds()
     last = env.hold_target(obs)
     try:
-        driver.reset(obs, env.goal)
+        driver.reset(seen, env.goal)
     except Exception as err:
         faults.error("reset", env.time, err)
+    events: list[str] = []
+
+    def observe() -> dict[str, np.ndarray]:
+        return disturbance.observe(env.observe(), env.time)
+
     buffer = EpisodeBuffer(obs) if record else None
     rng = np.random.default_rng([seed, 7])
     noise = np.zeros_like(last)
@@ -182,7 +209,15 @@ def run_episode(
     frame_steps, step = env.frame_steps, 0
     while step < env.max_control_steps:
         t = env.time
-        decide(driver, env.observe, t, faults)
+        event = disturbance.act(env, t)
+        if event is not None:
+            events.append(event.message)
+            if event.goal is not None:
+                try:
+                    driver.set_goal(event.goal)
+                except Exception as err:
+                    faults.error("set_goal", t, err)
+        decide(driver, observe, t, faults)
         last = checked_target(driver, t, lo, hi, last, faults)
         frame_start = step % frame_steps == 0
         if frame_start and target_noise > 0:
@@ -220,7 +255,7 @@ def run_episode(
         seed, success, success_time, duration, _time.perf_counter() - start,
         float(np.mean(errors)) if errors else 0.0, Counter(tracking.qp_status), tracking.limit_violations,
         faults.count, faults.messages, list(report.get("replan_ms", [])), int(report.get("missed_deadlines", 0)),
-        diverged, step, frames, float(episode_return),
+        diverged, step, frames, float(episode_return), events=events,
     )  # fmt: skip
     if buffer is not None and diverged is None:
         if not buffer.rewards:  # stopped before its first frame ended (a cap below one frame)

@@ -184,5 +184,39 @@ class PusherEnv:
             "action_layout": ACTION_LAYOUT,
         }
 
+    # --- what disturbances need ---------------------------------------------------
+    def disturbable(self) -> set[str]:
+        return {"object", "goal", "arm"}
+
+    def _slide(self, body: str, offset: np.ndarray) -> None:
+        """Move ``body`` (the object or the goal, each on two slide joints y, x) by ``offset`` (2,) [m]."""
+        m, d = self.model, self.data
+        for joint, delta in ((f"{body}_slidey", offset[1]), (f"{body}_slidex", offset[0])):
+            j = m.joint(joint)
+            lo, hi = m.jnt_range[j.id] if m.jnt_limited[j.id] else (-np.inf, np.inf)
+            d.qpos[m.jnt_qposadr[j.id]] = np.clip(d.qpos[m.jnt_qposadr[j.id]] + delta, lo, hi)
+            d.qvel[m.jnt_dofadr[j.id]] = 0.0
+        mujoco.mj_forward(m, d)
+        self._obs = self.observe()
+
+    def displace_object(self, offset: np.ndarray) -> bool:
+        self._slide("obj", offset)
+        return True
+
+    def move_goal(self, offset: np.ndarray) -> Goal | None:
+        self._slide("goal", offset)
+        if self.goal is None:
+            return None
+        # The goal observation moved with it: the object at the new goal, the arm as it ended there.
+        state = {k: v.copy() for k, v in self.goal.state.items()}
+        moved = self._obs["object_state"][3:6] - state["object_state"][3:6]
+        state["object_state"][:3] += moved
+        state["object_state"][3:6] += moved
+        self.goal = Goal(None, state, self.instruction)
+        return self.goal
+
+    def shove_body(self) -> int:
+        return int(self.model.body("tips_arm").id)
+
     def close(self) -> None:
         self.env.close()

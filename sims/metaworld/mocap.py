@@ -214,6 +214,12 @@ class MetaWorldEnv:
             obs["agentview_rgb"] = self.renderer(self.env.data)[::-1, ::-1].copy()
         return obs
 
+    def disturbable(self) -> set[str]:
+        return {"arm"}  # no object displacement or goal change on Meta-World here
+
+    def shove_body(self) -> int:
+        return int(self.env.model.body("hand").id)
+
     def close(self) -> None:
         if self.renderer is not None:
             self.renderer.close()

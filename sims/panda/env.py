@@ -168,6 +168,11 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._renderer = self._view = None
 
     # --- goals --------------------------------------------------------------
+    def refresh_goal(self) -> Goal:
+        """The goal made anew from the current state (after the goal itself moved)."""
+        self.goal = self._make_goal()
+        return self.goal
+
     def _make_goal(self) -> Goal:
         """Objects in their goal configuration, the arm posed there by IK; rendered."""
         goal = mujoco.MjData(self.model)

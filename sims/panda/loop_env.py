@@ -16,6 +16,7 @@ from sims.core.tracked_step import TrackingStats
 from sims.panda import scene
 from sims.panda.env import PandaEnv
 from sims.panda.experts import make_expert
+from sims.panda.tasks.base import Task
 from sims.panda.tracking import TargetTracking
 
 CAP_MARGIN = 0.05  # the hard cap of control steps: the episode's length plus this share
@@ -105,6 +106,43 @@ class PandaLoop:
             "physics_rate": 1.0 / scene.PHYSICS_DT,
             "action": "joint position targets (7) [rad] and gripper opening [m], followed by the QP tracker",
         }
+
+    # --- what disturbances need --------------------------------------------------
+    def observation_units(self) -> dict[str, tuple[str, ...]]:
+        """The kind of quantity of every observed value (``SensorNoise`` scales its noise by it)."""
+        return {
+            "joint_states": ("joint_rad",) * 7, "joint_vel": ("joint_vel",) * 7, "gripper_states": ("gripper_m",) * 2,
+            "ee_pos": ("ee_m",) * 3, "ee_ori": ("quat",) * 4,
+            "object_state": tuple(f"object_{u}" for u in self.env.task.object_units),
+        }  # fmt: skip
+
+    def disturbable(self) -> set[str]:
+        task = type(self.env.task)  # a task that overrides a hook of Task supports it
+        what = {"arm"}
+        if task.displace is not Task.displace:
+            what.add("object")
+        if task.move_goal is not Task.move_goal:
+            what.add("goal")
+        return what
+
+    def displace_object(self, offset: np.ndarray) -> bool:
+        env = self.env
+        moved = env.task.displace(env.model, env.data, np.asarray(offset, dtype=np.float64))
+        mujoco.mj_forward(env.model, env.data)
+        self._obs = None
+        return bool(moved)
+
+    def move_goal(self, offset: np.ndarray) -> Goal | None:
+        env = self.env
+        if not env.task.move_goal(env.model, env.data, np.asarray(offset, dtype=np.float64)):
+            return None
+        mujoco.mj_forward(env.model, env.data)
+        self._obs = None
+        return env.refresh_goal()
+
+    def shove_body(self) -> int:
+        """The hand: the body that carries the gripper's site."""
+        return int(self.env.model.site_bodyid[self.env.arm.site_id])
 
     def close(self) -> None:
         self.env.close()

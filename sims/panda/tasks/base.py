@@ -30,6 +30,7 @@ class Task(ABC):
     instruction: str
     episode_seconds: float
     object_state_dim: int
+    object_units: tuple[str, ...] = ()  # per object_state value: 'm' (a position) or 'rad' (an angle)
 
     @abstractmethod
     def objects_xml(self) -> str:
@@ -55,6 +56,24 @@ class Task(ABC):
     def apply_goal(self, model: mujoco.MjModel, data: mujoco.MjData) -> GoalPose:
         """Put the objects of ``data`` into the goal configuration of this episode and say
         where the gripper is then; the environment poses the arm there."""
+
+    # --- disturbances (``sims.core.disturbances``): the world changed mid-episode ------------
+    def displace(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        """Move the task's object by ``offset`` (2,) [m] over the table, as a nudge would (at
+        rest there); False when the task has none to move."""
+        return False
+
+    def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        """Move the goal (a target region, a plate) by ``offset`` (2,) [m]; False when it cannot."""
+        return False
+
+
+def place_free_body(data: mujoco.MjData, qpos: int, dof: int, xy: np.ndarray, z: float | None = None) -> None:
+    """Put the free body at ``qpos`` to ``xy`` (and ``z``), at rest, keeping its orientation."""
+    data.qpos[qpos : qpos + 2] = xy
+    if z is not None:
+        data.qpos[qpos + 2] = z
+    data.qvel[dof : dof + 6] = 0.0
 
 
 def joint_qpos(model: mujoco.MjModel, name: str) -> int:

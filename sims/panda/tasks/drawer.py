@@ -18,6 +18,7 @@ class Drawer(Task):
     instruction = "open the drawer"
     episode_seconds = 10.0
     object_state_dim = 4  # handle x, y, z; drawer opening
+    object_units = ("m", "m", "m", "m")
 
     def objects_xml(self) -> str:
         # An open-top cabinet that collides only with the arm; the drawer slides inside it on its joint.
@@ -74,3 +75,9 @@ class Drawer(Task):
         data.qpos[self._slide] = OPEN + 0.04
         mujoco.mj_kinematics(model, data)
         return GoalPose(self.handle(data), np.pi / 2, 0.016)
+
+    def displace(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        """The drawer pushed back in by the length of ``offset``."""
+        data.qpos[self._slide] = max(0.0, float(data.qpos[self._slide]) - float(np.linalg.norm(offset)))
+        data.qvel[self._slide_dof] = 0.0
+        return True

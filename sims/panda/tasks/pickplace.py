@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims.panda.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
+from sims.panda.tasks.base import GoalPose, Task, joint_dof, joint_qpos, place_free_body, quat_yaw, yaw_quat
 
 HALF = 0.02  # [m] half the cube's side
 PLATE_RADIUS = 0.07  # [m]
@@ -17,6 +17,7 @@ class PickPlace(Task):
     instruction = "put the red cube on the plate"
     episode_seconds = 10.0
     object_state_dim = 6  # cube x, y, z, yaw; plate x, y
+    object_units = ("m", "m", "m", "rad", "m", "m")
 
     def objects_xml(self) -> str:
         return f"""
@@ -31,6 +32,7 @@ class PickPlace(Task):
 
     def bind(self, model: mujoco.MjModel) -> None:
         self._qpos = joint_qpos(model, "pick_cube_joint")
+        self._dof = joint_dof(model, "pick_cube_joint")
         self._plate = model.body("plate").id
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
@@ -63,3 +65,13 @@ class PickPlace(Task):
         p = self.plate(model)
         data.qpos[self._qpos : self._qpos + 7] = [*p, PLATE_TOP + HALF, 1.0, 0.0, 0.0, 0.0]
         return GoalPose(np.array([*p, PLATE_TOP + 2 * HALF + 0.08]), 0.0, 0.08)
+
+    def displace(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        """The cube moved on the table, or knocked out of the gripper onto it."""
+        xy = np.clip(data.qpos[self._qpos : self._qpos + 2] + offset, [0.35, -0.3], [0.68, 0.3])
+        place_free_body(data, self._qpos, self._dof, xy, z=HALF)
+        return True
+
+    def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        model.body_pos[self._plate, :2] = np.clip(self.plate(model) + offset, [0.42, -0.22], [0.6, 0.22])
+        return True

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sims.panda.tasks.base import GoalPose, Task, joint_qpos, quat_yaw, yaw_quat
+from sims.panda.tasks.base import GoalPose, Task, joint_dof, joint_qpos, place_free_body, quat_yaw, yaw_quat
 
 HALF = 0.025  # [m] half the block's side
 HALF_HEIGHT = 0.02  # [m] half its height: low enough to pass under the hand when it tips
@@ -16,6 +16,7 @@ class Push(Task):
     instruction = "push the blue block into the green target region"
     episode_seconds = 10.0
     object_state_dim = 6  # block x, y, z, yaw; target x, y
+    object_units = ("m", "m", "m", "rad", "m", "m")
     tolerance = 0.04  # [m] block centre to target centre
 
     def objects_xml(self) -> str:
@@ -31,6 +32,7 @@ class Push(Task):
 
     def bind(self, model: mujoco.MjModel) -> None:
         self._qpos = joint_qpos(model, "push_block_joint")
+        self._dof = joint_dof(model, "push_block_joint")
         self._mocap = int(model.body_mocapid[model.body("push_target").id])
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
@@ -64,3 +66,12 @@ class Push(Task):
         away = start - t
         away = away / max(np.linalg.norm(away), 1e-9)
         return GoalPose(np.array([*(t + away * (HALF + 0.03)), 0.03]), 0.0, 0.0)
+
+    def displace(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        xy = np.clip(data.qpos[self._qpos : self._qpos + 2] + offset, [0.32, -0.35], [0.75, 0.35])
+        place_free_body(data, self._qpos, self._dof, xy)
+        return True
+
+    def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        data.mocap_pos[self._mocap, :2] = np.clip(self.target(data) + offset, [0.40, -0.28], [0.70, 0.28])
+        return True

@@ -14,6 +14,7 @@ class Reach(Task):
     instruction = "move the gripper to the red marker"
     episode_seconds = 4.0
     object_state_dim = 3
+    object_units = ("m", "m", "m")
     tolerance = 0.03  # [m]
     low = np.array([0.35, -0.25, 0.10])
     high = np.array([0.60, 0.25, 0.35])
@@ -42,3 +43,7 @@ class Reach(Task):
 
     def apply_goal(self, model: mujoco.MjModel, data: mujoco.MjData) -> GoalPose:
         return GoalPose(self.goal_position(data), 0.0, 0.0)
+
+    def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
+        data.mocap_pos[self._mocap, :2] = np.clip(self.goal_position(data)[:2] + offset, self.low[:2], self.high[:2])
+        return True

@@ -1,0 +1,89 @@
+"""``odeplan bench robust``: closed-loop success under disturbances, beside the nominal run.
+
+For one task and one policy (planner, behaviour cloning or the scripted expert), the same
+seeds are run nominally and under each disturbance (``sims.core.disturbances``) through
+the loop ``odeplan run`` uses; per disturbance the JSON has its magnitudes, success rate,
+its ratio to the nominal one, time to success, limit violations, faults, diverged
+episodes, missed deadlines and the events of the first episodes. A disturbance the task
+cannot take (no goal to move on Meta-World) is listed as not applicable.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from sims import registry
+from sims.core.disturbances import Disturbance, NotApplicableError, make_disturbances
+from sims.core.drivers import POLICIES, checkpoint_obs, make_driver
+from sims.core.loop import EpisodeResult, run_episode, summarise
+from sims.core.video import write_video
+from sims.exceptions import SimConfigError
+
+KEPT = ("success_rate", "time_to_success_s", "limit_violations", "faults", "diverged", "missed_deadlines",
+        "replan_ms_p50", "tracking_error", "episodes")  # fmt: skip
+
+
+def bench_robust(
+    task: str = "push", policy: str = "planner", mode: str = "velocity", checkpoint: str | Path | None = None,
+    disturbances: str | None = None, episodes: int = 50, seed: int = 1000, scale: float = 1.0,
+    video_failures: str | Path | None = None, progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """The nominal run and one run per disturbance on seeds ``seed …`` (see the module docstring)."""
+    from sims.runs import default_checkpoint
+
+    if policy not in POLICIES:
+        raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
+    task = registry.check_task(task)
+    chosen = make_disturbances(disturbances, scale)
+    if checkpoint is None and policy != "expert":
+        checkpoint = default_checkpoint(task)
+    obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
+    env = registry.make_env(task, image_size=64 if obs_kind == "pixels" else 0)
+    out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
+                           "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
+                           "episodes": episodes, "scale": scale, "disturbances": {}}  # fmt: skip
+    try:
+        driver, world = make_driver(policy, env, checkpoint, mode)
+        view = registry.make_view(env, world) if video_failures else None
+        nominal = _run(env, driver, Disturbance(), episodes, seed, view, video_failures, progress, policy)
+        out["nominal"] = nominal
+        for d in chosen:
+            try:
+                d.check(env)
+            except NotApplicableError as err:
+                out["disturbances"][d.name] = {"applicable": False, "why": str(err)}
+                continue
+            row = _run(env, driver, d, episodes, seed, view, video_failures, progress, policy)
+            base = nominal["success_rate"]
+            row["ratio_to_nominal"] = row["success_rate"] / base if base > 0 else None
+            out["disturbances"][d.name] = {"applicable": True, "magnitudes": d.describe(), **row}
+        if view is not None:
+            view.close()
+    finally:
+        env.close()
+    return out
+
+
+def _run(
+    env: Any, driver: Any, disturbance: Disturbance, episodes: int, seed: int, view: Any,
+    video_failures: str | Path | None, progress: bool, policy: str,
+) -> dict[str, Any]:  # fmt: skip
+    results: list[EpisodeResult] = []
+    bar = tqdm(range(episodes), desc=f"{policy} {env.task} {disturbance.name}", disable=not progress)
+    for k in bar:
+        result = run_episode(env, driver, seed + k, view=view, disturbance=disturbance)
+        if video_failures and not result.success and result.frames:
+            folder = Path(video_failures)
+            write_video(folder / f"{env.task.replace(':', '_')}_{policy}_{disturbance.name}_{seed + k}.mp4",
+                        result.frames + result.frames[-1:] * 10, fps=view.fps)  # fmt: skip
+        result.frames = []
+        results.append(result)
+        bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+    summary = summarise(results)
+    row = {k: summary[k] for k in KEPT}
+    row["events"] = [r.events for r in results[:3]]
+    row["failed_seeds"] = [r.seed for r in results if not r.success]
+    return row

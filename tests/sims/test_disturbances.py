@@ -1,0 +1,156 @@
+"""Disturbances: each does what it says, in its units, the same on the same seed for every policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sims.core.disturbances import (
+    ArmShoved,
+    Delayed,
+    GoalMoved,
+    LatePlans,
+    NotApplicableError,
+    ObjectDisplaced,
+    SensorNoise,
+    StaleObservations,
+    make_disturbances,
+)
+from sims.core.drivers import ExpertDriver, make_driver, shipped_checkpoint
+from sims.core.loop import run_episode
+from sims.exceptions import SimConfigError
+from sims.panda.loop_env import PandaLoop
+
+
+@pytest.fixture(scope="module")
+def push():
+    env = PandaLoop("push")
+    yield env
+    env.close()
+
+
+def test_sensor_noise_is_the_same_on_the_same_seed_and_scaled_by_kind_of_quantity(push):
+    obs = push.reset(1000)
+    draws = []
+    for seed in (1000, 1000, 1001):
+        noise = SensorNoise()
+        noise.reset(push, seed)
+        draws.append([noise.observe(obs, 0.05 * k) for k in range(200)])
+    for a, b in zip(draws[0], draws[1], strict=True):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert not np.array_equal(draws[0][0]["joint_states"], draws[2][0]["joint_states"])
+    errors = {k: np.std([d[k] - obs[k] for d in draws[0]], axis=0) for k in obs}
+    np.testing.assert_allclose(errors["joint_states"], 0.001, rtol=0.3)  # [rad]
+    np.testing.assert_allclose(errors["object_state"][[0, 1, 2, 4, 5]], 0.003, rtol=0.3)  # [m]
+    assert errors["object_state"][3] == pytest.approx(0.02, rel=0.3)  # the block's yaw [rad]
+    assert all(abs(np.linalg.norm(d["ee_ori"]) - 1) < 1e-12 for d in draws[0])  # still a unit quaternion
+
+
+def test_stale_observations_hand_over_the_previous_one_at_the_set_share(push):
+    stale = StaleObservations(share=0.3)
+    stale.reset(push, 1000)
+    handed = [stale.observe({"k": np.array([float(k)])}, 0.0)["k"][0] for k in range(1000)]
+    repeats = sum(a == b for a, b in zip(handed, handed[1:], strict=False))
+    assert 0.25 < repeats / 999 < 0.35
+
+
+def test_object_displaced_once_by_its_distance(push):
+    push.reset(1001)
+    d = ObjectDisplaced(distance_m=0.05, at_s=0.5)
+    d.reset(push, 1001)
+    before = push.observe()["object_state"][:2].copy()
+    assert d.act(push, 0.4) is None
+    event = d.act(push, 0.5)
+    assert event is not None and "5.0 cm" in event.message
+    after = push.observe()["object_state"][:2]
+    assert np.linalg.norm(after - before) == pytest.approx(0.05, abs=1e-6)
+    assert d.act(push, 0.6) is None  # once
+
+
+def test_arm_shoved_for_its_duration_then_released(push):
+    push.reset(1000)
+    d = ArmShoved(force_n=40.0, duration_s=0.1, at_s=0.2)
+    d.reset(push, 1000)
+    hand = push.shove_body()
+    d.act(push, 0.2)
+    force = push.data.xfrc_applied[hand, :3]
+    assert np.linalg.norm(force) == pytest.approx(40.0) and force[2] == 0.0
+    d.act(push, 0.25)
+    assert np.linalg.norm(push.data.xfrc_applied[hand]) == pytest.approx(40.0)
+    d.act(push, 0.302)
+    assert not push.data.xfrc_applied.any()
+
+
+def test_late_plans_hold_the_previous_target_for_the_delay(push):
+    push.reset(1000)
+    expert = ExpertDriver(push)
+    late = Delayed(expert, 0.1)
+    obs = push.observe()
+    late.reset(obs, push.goal)
+    late.step(obs, 0.0)
+    first = late.target(0.0).copy()  # nothing to hold before the first decision
+    expert.action = first + 0.1  # the next decision, as the expert would make it at 0.05 s
+    late.previous, late.effective = first, 0.05 + 0.1
+    np.testing.assert_array_equal(late.target(0.1), first)
+    np.testing.assert_array_equal(late.target(0.16), first + 0.1)
+
+
+def test_late_plans_charge_the_planner_and_leave_its_config_as_it_was(push):
+    driver, _ = make_driver("planner", push, shipped_checkpoint("push"), "velocity")
+    push.env.episode_seconds = 1.0
+    try:
+        result = run_episode(push, driver, 1000, disturbance=LatePlans(extra_s=0.2))
+    finally:
+        push.env.episode_seconds = push.env.task.episode_seconds
+    assert min(result.replan_ms) >= 200.0 and result.missed_deadlines >= 3
+    assert driver.planner.config.extra_latency_s == 0.0
+
+
+def test_goal_moved_tells_the_planner_and_moves_the_target_region(push):
+    driver, _ = make_driver("planner", push, shipped_checkpoint("push"), "velocity")
+    push.env.episode_seconds = 0.5
+    try:
+        result = run_episode(push, driver, 1000, disturbance=GoalMoved(distance_m=0.06, at_s=0.3))
+        target = push.observe()["object_state"][4:6]
+        goal_tokens = driver.planner.goal.clone()
+        push.reset(1000)
+        original = push.observe()["object_state"][4:6]
+    finally:
+        push.env.episode_seconds = push.env.task.episode_seconds
+    assert result.events and "goal moved 6.0 cm" in result.events[0] and result.faults == 0
+    assert 0.0 < np.linalg.norm(target - original) <= 0.06 + 1e-9
+    driver.planner.reset(push.goal.observation())
+    assert not np.allclose(goal_tokens.numpy(), driver.planner.goal.numpy())  # the planner plans to the new goal
+
+
+def test_what_a_task_cannot_take_is_said_before_the_episode():
+    reach = PandaLoop("reach")
+    with pytest.raises(NotApplicableError, match="displace"):
+        run_episode(reach, ExpertDriver(reach), 0, disturbance=ObjectDisplaced())
+    reach.close()
+    with pytest.raises(SimConfigError, match="unknown disturbance"):
+        make_disturbances("noise,earthquake")
+    with pytest.raises(SimConfigError, match="distance_m"):
+        ObjectDisplaced(distance_m=-1.0)
+    twice = make_disturbances("displace,shove", scale=2.0)
+    assert twice[0].distance_m == pytest.approx(0.1) and twice[0].at_s == ObjectDisplaced().at_s
+    assert twice[1].force_n == pytest.approx(80.0) and twice[1].duration_s == ArmShoved().duration_s
+
+
+@pytest.mark.slow
+def test_bench_robust_end_to_end_the_planner_survives_stale_observations(tmp_path):
+    """One disturbance through ``odeplan bench robust`` on a few seeds: the shipped Push planner
+    succeeds within every limit (measured 17/20 on seeds 1000–1019 under this disturbance)."""
+    import json
+
+    from odeplan.cli import main
+
+    report = tmp_path / "robust.json"
+    assert main(["bench", "robust", "--task", "push", "--disturbances", "stale", "--episodes", "4", "--json",
+                 str(report), "--quiet"]) == 0  # fmt: skip
+    result = json.loads(report.read_text())
+    stale = result["disturbances"]["stale"]
+    assert stale["applicable"] and stale["magnitudes"] == {"share": 0.3}
+    assert stale["success_rate"] >= 0.75 and stale["limit_violations"] == 0 and stale["diverged"] == 0
+    assert result["nominal"]["limit_violations"] == 0
