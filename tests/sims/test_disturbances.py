@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -51,7 +53,7 @@ def test_stale_observations_hand_over_the_previous_one_at_the_set_share(push):
     stale = StaleObservations(share=0.3)
     stale.reset(push, 1000)
     handed = [stale.observe({"k": np.array([float(k)])}, 0.0)["k"][0] for k in range(1000)]
-    repeats = sum(a == b for a, b in zip(handed, handed[1:], strict=False))
+    repeats = sum(a == b for a, b in itertools.pairwise(handed))
     assert 0.25 < repeats / 999 < 0.35
 
 
