@@ -47,7 +47,9 @@ class PlannerConfig:
     that integrates one latent trajectory from the first observation of an episode
     (``open_loop_horizon_s`` long) and later reads its subgoals off that trajectory, the
     head still seeing the measured proprioception; extra_latency_s [s]: charged to every plan
-    on top of its measured compute time (a slower computer, a network hop to a GPU)."""
+    on top of its compute time (a slower computer, a network hop to a GPU); charged_latency_s
+    [s]: the compute time charged to every plan in place of the measured one (None: measured),
+    for runs that must not depend on the machine's load (tests, reproductions)."""
 
     replan_dtau: float = 0.05
     method: str | None = None
@@ -58,8 +60,13 @@ class PlannerConfig:
     open_loop: bool = False
     open_loop_horizon_s: float = 12.0
     extra_latency_s: float = 0.0
+    charged_latency_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.charged_latency_s is not None and not (
+            math.isfinite(self.charged_latency_s) and self.charged_latency_s >= 0
+        ):
+            raise UsageError(f"charged_latency_s must be None or a finite time >= 0 [s], got {self.charged_latency_s}")
         if not (math.isfinite(self.extra_latency_s) and self.extra_latency_s >= 0):
             raise UsageError(f"extra_latency_s must be a finite time >= 0 [s], got {self.extra_latency_s}")
         if not 0 < self.replan_dtau <= 1:
@@ -200,7 +207,10 @@ class Planner:
                 plan = self._open_loop_plan(observation, time, shift)
             else:
                 plan = self.plan(observation, time=time, shift_s=shift)
-            delay = plan.timing_ms["total"] / 1e3 + self.config.extra_latency_s
+            compute = plan.timing_ms["total"] / 1e3
+            if self.config.charged_latency_s is not None:
+                compute = self.config.charged_latency_s
+            delay = compute + self.config.extra_latency_s
             self.latencies_ms.append(delay * 1e3)
             self.latency_s = delay if self.replans == 0 else 0.8 * self.latency_s + 0.2 * delay
             self.replans += 1

@@ -201,3 +201,15 @@ def test_bench_replan_reports_every_stage_and_the_discrete_ratio():
     one, two = result["rows"]
     assert two["integrate_ms_p50"] > one["integrate_ms_p50"]  # more solver steps cost more
     assert result["discrete_over_ode"] > 0
+
+
+def test_a_charged_latency_replaces_the_measured_one_and_is_validated():
+    import pytest
+
+    from odeplan.exceptions import UsageError
+    from odeplan.planner import PlannerConfig
+
+    with pytest.raises(UsageError, match="charged_latency_s"):
+        PlannerConfig(charged_latency_s=-0.001)
+    with pytest.raises(UsageError, match="extra_latency_s"):
+        PlannerConfig(extra_latency_s=float("nan"))

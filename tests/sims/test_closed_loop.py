@@ -140,3 +140,16 @@ def test_plan_latency_through_the_real_planner_is_charged_to_simulated_time(push
         assert active.ready == pytest.approx(active.time + active.timing_ms["total"] / 1e3 + extra_s)  # this late
     else:
         assert len(result.replan_ms) == 8 and result.missed_deadlines == 0  # one plan per 0.125 s
+
+
+def test_a_charged_latency_makes_the_run_independent_of_the_machine(push_env):
+    """With a fixed compute time charged per plan, two runs of the same seed are identical."""
+    from sims.core.drivers import make_driver, shipped_checkpoint
+
+    runs = []
+    for _ in range(2):
+        driver, _ = make_driver("planner", push_env, shipped_checkpoint("push"), "velocity", charged_latency_s=0.004)
+        with short(push_env, 1.0):
+            runs.append(run_episode(push_env, driver, 1000, record=True))
+    assert all(ms == pytest.approx(4.0) for ms in runs[0].replan_ms)
+    np.testing.assert_array_equal(runs[0].episode.obs["joint_states"], runs[1].episode.obs["joint_states"])

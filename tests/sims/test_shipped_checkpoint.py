@@ -4,6 +4,11 @@ Measured over 50 seeds (1000-1049, see README), velocity-conditioned head: PickP
 planner 0.94 against behaviour cloning 0.36; Push planner 0.80 against 0.92. So the
 comparison with the baseline is asserted on PickPlace, where the planner wins it, and on
 Push the planner's own level is guarded instead of a comparison it loses.
+
+Each plan is charged a fixed compute time, the median measured on a quiet machine (4 ms on
+the Panda tasks, 7 ms on Pusher), in place of its measured one: a closed-loop result that
+charges measured time changes with the machine's load (a Pusher run in the full suite once
+gave 5/8 where it gives 7/8 alone), and these tests must not.
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ from __future__ import annotations
 import pytest
 
 from sims.runs import run
+
+PANDA, PUSHER = 0.004, 0.007  # [s] compute time charged per plan: the quiet-machine medians
 
 
 def _clean(result):
@@ -21,8 +28,10 @@ def _clean(result):
 
 @pytest.mark.slow
 def test_shipped_pickplace_planner_beats_behaviour_cloning_on_the_same_seeds():
-    planner = run("pickplace", "planner", episodes=8, seed=1000, mode="velocity", progress=False)
-    bc = run("pickplace", "bc", episodes=8, seed=1000, progress=False)
+    planner = run(
+        "pickplace", "planner", episodes=8, seed=1000, mode="velocity", progress=False, charged_latency_s=PANDA
+    )
+    bc = run("pickplace", "bc", episodes=8, seed=1000, progress=False, charged_latency_s=PANDA)
     assert planner["obs"] == "state" and planner["mode"] == "velocity"
     successes = [[e["success"] for e in r["episodes_detail"]] for r in (planner, bc)]
     assert planner["success_rate"] > bc["success_rate"], successes
@@ -34,7 +43,7 @@ def test_shipped_pickplace_planner_beats_behaviour_cloning_on_the_same_seeds():
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sequential", "velocity"])
 def test_shipped_push_planner_succeeds_without_limit_violations_or_late_plans(mode):
-    result = run("push", "planner", episodes=8, seed=1000, mode=mode, progress=False)
+    result = run("push", "planner", episodes=8, seed=1000, mode=mode, progress=False, charged_latency_s=PANDA)
     assert result["mode"] == mode
     assert result["success_rate"] >= 0.5, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
@@ -43,8 +52,9 @@ def test_shipped_push_planner_succeeds_without_limit_violations_or_late_plans(mo
 @pytest.mark.slow
 def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
     """Gymnasium's Pusher-v5 from the shipped checkpoint (over 50 seeds the planner got 0.86,
-    behaviour cloning 0.60; on these 8 seeds 7 and 6)."""
-    result = run("gym:Pusher-v5", "planner", episodes=8, seed=1000, mode="sequential", progress=False)
+    behaviour cloning 0.60; on these 8 seeds, 7 ms charged per plan, 6 of 8)."""
+    result = run("gym:Pusher-v5", "planner", episodes=8, seed=1000, mode="sequential", progress=False,
+                 charged_latency_s=PUSHER)  # fmt: skip
     assert result["checkpoint"].endswith("pusher-state") and result["return_mean"] < 0
     assert result["success_rate"] >= 0.75, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
