@@ -25,7 +25,7 @@ from odeplan.exceptions import EpisodeFileError
 __all__ = ["EpisodeWriter", "merge_files"]
 
 # Recording settings that episodes of one file must share (mixing them would mix datasets).
-SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout")
+SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
 
 
 def _setting(env_args: dict[str, Any], key: str) -> Any:

@@ -132,6 +132,12 @@ class IDMTrainConfig:
     weight_decay: float = 1e-4
     proprio_noise: float = 0.02  # [std of the standardised proprioception] against closed-loop drift
     seed: int = 0
+    # Observation noise in the data: ``obs_noise_copies`` extra copies of every frame, each
+    # observation key of ``obs_noise`` perturbed by Gaussian noise of that std (its own units,
+    # e.g. rad for joint_states, m for object positions), the labels kept as the clean targets
+    # (relative ones measured from the noisy joint positions the head will see).
+    obs_noise: tuple[tuple[str, float], ...] = ()
+    obs_noise_copies: int = 0
 
     def __post_init__(self) -> None:
         if self.steps < 10 or self.batch < 1 or self.lr <= 0 or self.proprio_noise < 0:
@@ -139,6 +145,12 @@ class IDMTrainConfig:
                 f"steps must be ≥ 10 and batch ≥ 1, lr positive, proprio_noise ≥ 0; got steps {self.steps}, "
                 f"batch {self.batch}, lr {self.lr}, proprio_noise {self.proprio_noise}"
             )
+        object.__setattr__(self, "obs_noise", tuple((str(k), float(v)) for k, v in self.obs_noise))
+        if self.obs_noise_copies < 0 or any(not (np.isfinite(v) and v >= 0) for _, v in self.obs_noise):
+            raise UsageError(f"obs_noise stds must be finite and >= 0 and obs_noise_copies >= 0, got "
+                             f"{self.obs_noise} and {self.obs_noise_copies}")  # fmt: skip
+        if self.obs_noise_copies and not self.obs_noise:
+            raise UsageError("obs_noise_copies needs obs_noise: which keys, how much (e.g. object_state=0.003)")
 
 
 class InverseDynamics(nn.Module):
@@ -247,28 +259,41 @@ def labels(actions: np.ndarray, timestamps: np.ndarray, reference: np.ndarray, o
     return out.astype(np.float32)
 
 
-def build_dataset(world: ODEWorld, config: IDMConfig, path: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Inputs, labels and current joint positions of every frame of every episode in ``path``."""
+def build_dataset(
+    world: ODEWorld, config: IDMConfig, path: str | Path, progress: bool = True, train: IDMTrainConfig | None = None
+) -> dict[str, Any]:
+    """Inputs, labels and current joint positions of every frame of every episode in ``path``
+    (and of the noisy copies ``train`` asks for)."""
     from odeplan.data import EpisodeReader
 
     reader = EpisodeReader(path)
     layout: ActionLayout | None = None
     xs, ys, ps = [], [], []
+    copies = train.obs_noise_copies if train is not None else 0
+    noise = dict(train.obs_noise) if train is not None else {}
+    rng = np.random.default_rng(train.seed if train is not None else 0)
     for episode in tqdm(reader.episodes(), total=len(reader), desc="plans", disable=not progress):
         if layout is None:
             layout = ActionLayout.of_file(reader.env_args, episode.actions.shape[1], config.proprio_keys[0])
-        # A file without goals (robomimic, LIBERO): each demonstration's last frame, where it succeeded.
-        goal = episode.goal or {k: v[-1] for k, v in episode.obs.items()}
-        s = world.tokens(episode.obs)
-        g = world.tokens({k: v[None] for k, v in goal.items()})
-        feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
-        p = proprio(episode.obs, config.proprio_keys)
-        xs.append(np.concatenate([feats.numpy(), p], axis=1))
-        ps.append(p)
         if episode.actions.shape[1] != layout.dim:
             raise UsageError(f"{path}: actions have {episode.actions.shape[1]} values, its layout says {layout.dim}")
-        ref = layout.reference(episode.obs)
-        ys.append(labels(episode.actions, episode.timestamps, ref, config.taus * world.horizon_s))
+        # A file without goals (robomimic, LIBERO): each demonstration's last frame, where it succeeded.
+        goal = episode.goal or {k: v[-1] for k, v in episode.obs.items()}
+        g = world.tokens({k: v[None] for k, v in goal.items()})
+        missing = [k for k in noise if k not in episode.obs]
+        if missing:
+            raise UsageError(f"obs_noise names {missing}, which {path} does not record (it has {sorted(episode.obs)})")
+        for copy in range(1 + copies):
+            obs = episode.obs if copy == 0 else {
+                k: v + rng.normal(0.0, noise[k], v.shape) if k in noise else v for k, v in episode.obs.items()
+            }  # fmt: skip
+            s = world.tokens(obs)
+            feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
+            p = proprio(obs, config.proprio_keys)
+            xs.append(np.concatenate([feats.numpy(), p], axis=1))
+            ps.append(p)
+            ref = layout.reference(obs)
+            ys.append(labels(episode.actions, episode.timestamps, ref, config.taus * world.horizon_s))
     if layout is None:
         raise UsageError(f"{path} holds no episodes")
     return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps),
@@ -287,7 +312,7 @@ def train_idm(
     """Train a head on ``data`` with ``world`` frozen; writes ``<out>/checkpoint`` and ``<out>/log.csv``."""
     out = Path(out)
     world.method, world.step = config.method, config.step
-    dataset = build_dataset(world, config, data, progress)
+    dataset = build_dataset(world, config, data, progress, train)
     x, y = torch.from_numpy(dataset["x"]), torch.from_numpy(dataset["y"])
     n_proprio = dataset["proprio"].shape[1]
     stats = {

@@ -11,7 +11,8 @@ from tqdm import tqdm
 
 from odeplan.episode_writer import EpisodeWriter
 from sims import registry
-from sims.core.drivers import POLICIES, ExpertDriver, checkpoint_obs, make_driver, shipped_checkpoint
+from sims.core.disturbances import make_disturbances
+from sims.core.drivers import POLICIES, ExpertDriver, Labelled, checkpoint_obs, make_driver, shipped_checkpoint
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.recording import record_demos
 from sims.core.video import write_video
@@ -71,14 +72,19 @@ def run(
 def collect(
     task: str, episodes: int, out: str | Path, image_size: int = 64, seed: int = 0, keep_failures: bool = False,
     max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
-    frame_rate: float | None = None,
+    frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
+    mode: str = "velocity", disturbances: str | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
     failed attempts are skipped unless ``keep_failures``, diverged ones always. ``target_noise``
     > 0: DART demonstrations (see ``run_episode``), recorded in the file's ``env_args``.
     ``frame_rate`` [Hz]: the Panda tasks' recording rate (20 by default); benchmark tasks
-    record at their own."""
+    record at their own. ``driver`` 'planner' or 'bc' (from ``checkpoint``, head ``mode``):
+    the learnt policy drives and the scripted expert's targets at the states it reaches are
+    recorded (DAgger); every episode is kept, failed ones too, since their states are the point.
+    ``disturbances`` (comma-separated names of ``sims.core.disturbances``): episode k meets the
+    (k mod n)-th of them, so the demonstrations show the expert recovering from each."""
     if not (np.isfinite(target_noise) and target_noise >= 0):
         raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
     task = registry.check_task(task)
@@ -92,12 +98,23 @@ def collect(
     env = registry.make_env(task, image_size=image_size, **kw)
     try:
         env_args = {**env.env_args(), "target_noise": float(target_noise)}
+        acting: Any = ExpertDriver(env)
+        if driver != "expert":
+            if driver not in ("planner", "bc"):
+                raise SimConfigError(f"driver must be 'expert', 'planner' or 'bc', got {driver!r}")
+            learner, _ = make_driver(driver, env, checkpoint or default_checkpoint(task), mode)
+            acting, keep_failures = Labelled(learner, acting), True
+            env_args["labelled"] = {"driver": driver, "mode": mode, "checkpoint": str(checkpoint or "shipped")}
+        chosen = make_disturbances(disturbances) if disturbances else []
+        if chosen:
+            env_args["disturbances"] = [{"name": d.name, **d.describe()} for d in chosen]
         writer = EpisodeWriter(out, env_args, {"language_instruction": env.instruction, "task": env.task})
-        driver = ExpertDriver(env)
 
         def play(k: int) -> EpisodeResult:
-            return run_episode(env, driver, k, record=True, target_noise=target_noise)
+            disturbance = chosen[k % len(chosen)] if chosen else None
+            return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance)
 
-        return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, f"collect {task}")
+        desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
+        return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc)
     finally:
         env.close()

@@ -32,6 +32,23 @@ def key_list(text: str) -> tuple[str, ...]:
     return keys
 
 
+def key_values(text: str) -> tuple[tuple[str, float], ...]:
+    """Comma-separated ``key=number`` pairs, e.g. ``joint_states=0.001,object_state=0.003``."""
+    pairs = []
+    for item in (i.strip() for i in text.split(",") if i.strip()):
+        key, _, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected key=number pairs, got {item!r} in {text!r}") from None
+        if not key or not math.isfinite(number) or number < 0:
+            raise argparse.ArgumentTypeError(f"expected key=number with a finite number >= 0, got {item!r}")
+        pairs.append((key.strip(), number))
+    if not pairs:
+        raise argparse.ArgumentTypeError(f"expected key=number pairs, got {text!r}")
+    return tuple(pairs)
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

@@ -24,6 +24,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
         keep_failures=args.keep_failures,
         target_noise=args.target_noise,
         progress=not args.quiet,
+        driver=args.driver,
+        checkpoint=args.checkpoint,
+        mode=args.mode,
+        disturbances=args.disturbances,
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "
@@ -169,7 +173,8 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
         mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step,
         **({"proprio_keys": args.state_keys} if args.state_keys else {}),
     )  # fmt: skip
-    train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
+    train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed, obs_noise=args.obs_noise,
+                           obs_noise_copies=args.obs_noise_copies)  # fmt: skip
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
     print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
     write_json(args.json, result)

@@ -11,6 +11,7 @@ from odeplan.cli.args import (
     TASK_HELP,
     image_size_arg,
     key_list,
+    key_values,
     positive_float,
     positive_int,
     rate_arg,
@@ -50,6 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="std of noise on the executed targets' positions (rad or m), held per frame; clean targets recorded",
     )
+    p.add_argument(
+        "--driver",
+        choices=("expert", "planner", "bc"),
+        default="expert",
+        help="who acts: the expert (demonstrations) or a learnt policy whose states the expert labels (DAgger)",
+    )
+    p.add_argument("--checkpoint", default=None, help="--driver planner|bc: folder with world/, idm-<mode>/, bc/")
+    p.add_argument("--disturbances", default=None, help="recoveries: episode k meets the (k mod n)-th of these")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="--driver planner")
     p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
@@ -187,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the proprioception the head reads, comma-separated (default joint_states,gripper_states; "
         "a robomimic file: robot0_joint_pos,robot0_gripper_qpos)",
     )
+    p.add_argument(
+        "--obs-noise",
+        type=key_values,
+        default=(),
+        help="observation noise in the data, std per key in its units, e.g. joint_states=0.001,object_state=0.003",
+    )
+    p.add_argument("--obs-noise-copies", type=int, default=0, help="noisy copies of every frame (with --obs-noise)")
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)

@@ -101,6 +101,47 @@ class PlannerDriver:
         return self.planner.active
 
 
+class Labelled:
+    """One driver acts (``learner``), another labels (``labeller``, the scripted expert): the
+    episode goes where the learner takes it and its recording holds the labeller's targets at
+    the states the learner reached (DAgger). Both are asked for a decision when due."""
+
+    def __init__(self, learner: Driver, labeller: Driver) -> None:
+        self.learner, self.labeller = learner, labeller
+        self.name = f"{learner.name} labelled by {labeller.name}"
+
+    def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
+        self.labeller.reset(obs, goal)
+        self.learner.reset(obs, goal)
+
+    def due(self, time: float) -> bool:
+        return self.learner.due(time) or self.labeller.due(time)
+
+    def step(self, obs: dict[str, np.ndarray], time: float) -> None:
+        if self.labeller.due(time):
+            self.labeller.step(obs, time)
+        if self.learner.due(time):
+            self.learner.step(obs, time)
+
+    def target(self, time: float) -> np.ndarray:
+        return self.learner.target(time)
+
+    def label(self, time: float) -> np.ndarray:
+        return np.asarray(self.labeller.target(time), dtype=np.float64)
+
+    def report(self) -> dict[str, Any]:
+        return self.learner.report()
+
+    def defer(self, time: float) -> None:
+        self.learner.defer(time)
+        if self.labeller.due(time):
+            self.labeller.defer(time)
+
+    def set_goal(self, goal: Goal) -> None:
+        self.learner.set_goal(goal)
+        self.labeller.set_goal(goal)
+
+
 def shipped_checkpoint(name: str, obs: str = "state") -> Path:
     """The checkpoint folder shipped with odeplan as ``<name>-<obs>``."""
     import odeplan

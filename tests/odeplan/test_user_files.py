@@ -13,6 +13,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from odeplan.cli import main
 from odeplan.data import EpisodeReader
@@ -141,3 +142,23 @@ def test_a_missing_key_names_the_keys_the_file_has(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "object_state" in err and "ee_pos" in err  # what is missing, and what the file has
+
+
+def test_observation_noise_copies_perturb_the_inputs_and_keep_the_labels(tmp_path):
+    from odeplan.idm import IDMConfig, IDMTrainConfig, build_dataset
+    from odeplan.world import ODEWorld
+
+    data = libero_file(tmp_path / "libero.hdf5", n=3, t=20)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "wm"), "--size", "ci", "--steps", "10",
+                 "--state-keys", "joint_states,gripper_states,ee_pos", "--quiet"]) == 0  # fmt: skip
+    world = ODEWorld.load(tmp_path / "wm" / "checkpoint")
+    config = IDMConfig(mode="velocity")
+    clean = build_dataset(world, config, data, progress=False)
+    noisy = build_dataset(world, config, data, progress=False,
+                          train=IDMTrainConfig(obs_noise=(("joint_states", 0.01),), obs_noise_copies=2))  # fmt: skip
+    assert len(noisy["x"]) == 3 * len(clean["x"])
+    t = 20  # frames per episode: the clean rows of episode 0, then its two noisy copies
+    np.testing.assert_array_equal(noisy["y"][:t], noisy["y"][t : 2 * t])  # the labels stay the clean targets
+    gap = noisy["proprio"][t : 2 * t, :7] - noisy["proprio"][:t, :7]
+    assert np.std(gap) == pytest.approx(0.01, rel=0.25)  # [rad] on the joints, nothing on the fingers
+    np.testing.assert_array_equal(noisy["proprio"][t : 2 * t, 7:], noisy["proprio"][:t, 7:])

@@ -1,0 +1,64 @@
+"""Data with recoveries: DART on the Panda tasks, and DAgger-style labelling of a learnt policy's states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from odeplan.data import EpisodeReader
+from sims.panda.experts import make_expert
+from sims.panda.loop_env import PandaLoop
+from sims.runs import collect
+
+
+def test_dagger_collection_records_the_expert_at_the_states_the_learnt_policy_reaches(tmp_path):
+    path = tmp_path / "dagger.hdf5"
+    summary = collect("push", 2, path, image_size=0, seed=10000, progress=False, driver="bc")
+    reader = EpisodeReader(path)
+    assert summary["episodes"] == 2 and reader.seeds == [10000, 10001]  # kept, failed or not
+    assert reader.env_args["labelled"] == {"driver": "bc", "mode": "velocity", "checkpoint": "shipped"}
+    episode = reader.episode(0)
+    # Every recorded target is what the expert commands, fed the observations the run recorded.
+    env = PandaLoop("push")
+    expert = make_expert(env.env)
+    first = {k: v[0] for k, v in episode.obs.items()}
+    expert.reset(first)
+    labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
+    np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
+    # ... at states the behaviour-cloning head, not the expert, led the arm to.
+    demo = tmp_path / "demo.hdf5"
+    collect("push", 1, demo, image_size=0, seed=10000, progress=False, keep_failures=True)
+    own = EpisodeReader(demo).episode(0)
+    n = min(len(own), len(episode))
+    assert np.abs(own.obs["joint_states"][:n] - episode.obs["joint_states"][:n]).max() > 0.01
+    env.close()
+
+
+def test_dart_on_a_panda_task_perturbs_what_is_executed_and_records_the_clean_expert(tmp_path):
+    for name, noise in (("clean", 0.0), ("noisy", 0.02)):
+        collect("push", 1, tmp_path / f"{name}.hdf5", image_size=0, seed=3, progress=False, target_noise=noise,
+                keep_failures=True)  # fmt: skip
+    clean, noisy = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in ("clean", "noisy"))
+    assert noisy.env_args["target_noise"] == 0.02 and clean.env_args["target_noise"] == 0.0
+    a, b = clean.episode(0), noisy.episode(0)
+    np.testing.assert_array_equal(a.actions[0], b.actions[0])  # the same first decision
+    assert np.abs(a.obs["joint_states"][1:10] - b.obs["joint_states"][1:10]).max() > 0.003  # executed elsewhere
+    # The recorded targets are the expert's own for the states reached, not the noisy executed ones.
+    env = PandaLoop("push")
+    expert = make_expert(env.env)
+    expert.reset({k: v[0] for k, v in b.obs.items()})
+    labels = np.stack([expert.act({k: v[i] for k, v in b.obs.items()}) for i in range(len(b) - 1)])
+    np.testing.assert_allclose(b.actions[:-1], labels, atol=1e-12)
+    env.close()
+
+
+def test_demonstrations_with_disturbances_show_the_expert_recovering(tmp_path):
+    path = tmp_path / "recoveries.hdf5"
+    summary = collect("push", 2, path, image_size=0, seed=20000, progress=False, disturbances="displace,shove")
+    reader = EpisodeReader(path)
+    assert summary["episodes"] == 2 and [d["name"] for d in reader.env_args["disturbances"]] == ["displace", "shove"]
+    displaced = next(e for e in reader.episodes() if e.seed % 2 == 0)  # episode k meets disturbance k mod 2
+    jumps = np.linalg.norm(np.diff(displaced.obs["object_state"][:, :2], axis=0), axis=1)
+    k = int(np.argmax(jumps))
+    assert jumps[k] == pytest.approx(0.05, abs=0.01) and displaced.timestamps[k + 1] == pytest.approx(2.0, abs=0.06)
+    assert displaced.success  # the expert recovered and the recording holds how
