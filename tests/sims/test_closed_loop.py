@@ -143,7 +143,7 @@ def test_plan_latency_through_the_real_planner_is_charged_to_simulated_time(push
 
 
 def test_a_charged_latency_makes_the_run_independent_of_the_machine(push_env):
-    """With a fixed compute time charged per plan, two runs of the same seed are identical."""
+    """With a fixed compute time charged per plan, two runs of the same seed are the same."""
     from sims.core.drivers import make_driver, shipped_checkpoint
 
     runs = []
@@ -152,4 +152,5 @@ def test_a_charged_latency_makes_the_run_independent_of_the_machine(push_env):
         with short(push_env, 1.0):
             runs.append(run_episode(push_env, driver, 1000, record=True))
     assert all(ms == pytest.approx(4.0) for ms in runs[0].replan_ms)
-    np.testing.assert_array_equal(runs[0].episode.obs["joint_states"], runs[1].episode.obs["joint_states"])
+    # equal to round-off (torch's CPU kernels may sum in another order); timing would move them by far more
+    np.testing.assert_allclose(runs[0].episode.obs["joint_states"], runs[1].episode.obs["joint_states"], atol=1e-5)
