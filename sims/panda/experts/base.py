@@ -38,6 +38,11 @@ class Expert(ABC):
 
     max_yaw_rate = 2.0  # [rad/s]
     leash = 0.03  # [m] the commanded pose stays this close to the gripper (contact)
+    # [rad] a joint command this far from the arm starts again from the arm. The expert's own
+    # demonstrations never lead by more than 0.28 rad (Push, 60 demonstrations); a learnt policy
+    # or a shove can take the arm far from the expert's command, and an IK warm-started there
+    # gives targets that belong to another posture (DAgger labels up to 2.4 rad off without it).
+    resync = 0.35
 
     def __init__(self, env: PandaEnv, frame_rate: float = 20.0) -> None:
         self.env = env
@@ -64,6 +69,9 @@ class Expert(ABC):
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Joint targets (7,) [rad] and gripper opening [m] as one (8,) action."""
+        q = obs["joint_states"]
+        if float(np.max(np.abs(self.q_cmd - q))) > self.resync:
+            self.q_cmd = np.array(q, dtype=np.float64)
         wp = self.waypoint(obs)
         self.timer += 1
         step = wp.position - self.p_cmd
