@@ -43,7 +43,8 @@ def run(
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
     obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
-    camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).prefix != "")
+    # Pixel models need the camera; so do videos, except the Panda's (its plan view renders its own).
+    camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).name != "panda")
     if camera and not registry.has_camera(task):
         raise SimConfigError(f"{task} has no camera here: it runs state models only, without --video")
     env = registry.make_env(task, image_size=64 if camera else 0)  # state models need no camera

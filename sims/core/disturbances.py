@@ -150,13 +150,9 @@ def _direction(rng: np.random.Generator) -> np.ndarray:
 
 
 @dataclass
-class ObjectDisplaced(Disturbance):
-    """Once, at ``at_s`` [s], the object moved ``distance_m`` [m] in a random direction over the
-    table (pushed; a cube in the gripper is knocked out onto the table)."""
+class Once(Disturbance):
+    """Base of a disturbance that happens once, at ``at_s`` [s] of simulated time."""
 
-    name: ClassVar[str] = "displace"
-    needs: ClassVar[str | None] = "object"
-    distance_m: float = 0.05
     at_s: float = 2.0
 
     def reset(self, env: Any, seed: int) -> None:
@@ -167,10 +163,26 @@ class ObjectDisplaced(Disturbance):
         if self.done or t < self.at_s:
             return None
         self.done = True
-        offset = self.distance_m * _direction(self.rng)
-        if not env.displace_object(offset):
-            raise NotApplicableError(f"{env.task} has no object to displace")
-        return Event(f"object displaced {self.distance_m * 100:.1f} cm at {t:.2f} s")
+        return self.happen(env, t)
+
+    def happen(self, env: Any, t: float) -> Event:
+        raise NotImplementedError
+
+
+@dataclass
+class ObjectDisplaced(Once):
+    """Once, at ``at_s`` [s], the object moved ``distance_m`` [m] in a random direction over the
+    table (pushed; a cube in the gripper is knocked out onto the table)."""
+
+    name: ClassVar[str] = "displace"
+    needs: ClassVar[str | None] = "object"
+    distance_m: float = 0.05
+    at_s: float = 2.0
+
+    def happen(self, env: Any, t: float) -> Event:
+        moved = env.displace_object(self.distance_m * _direction(self.rng))
+        return Event(f"object {'displaced' if moved else 'could not be displaced'} {self.distance_m * 100:.1f} cm "
+                     f"at {t:.2f} s")  # fmt: skip
 
 
 @dataclass
@@ -264,7 +276,7 @@ class Delayed:
 
 
 @dataclass
-class GoalMoved(Disturbance):
+class GoalMoved(Once):
     """Once, at ``at_s`` [s], the goal moves ``distance_m`` [m] in a random direction (Push's
     target region, PickPlace's plate); the driver is told the new goal observation."""
 
@@ -273,17 +285,10 @@ class GoalMoved(Disturbance):
     distance_m: float = 0.06
     at_s: float = 1.5
 
-    def reset(self, env: Any, seed: int) -> None:
-        super().reset(env, seed)
-        self.done = False
-
-    def act(self, env: Any, t: float) -> Event | None:
-        if self.done or t < self.at_s:
-            return None
-        self.done = True
+    def happen(self, env: Any, t: float) -> Event:
         goal = env.move_goal(self.distance_m * _direction(self.rng))
         if goal is None:
-            raise NotApplicableError(f"{env.task} has no goal to move")
+            return Event(f"goal could not be moved at {t:.2f} s")
         return Event(f"goal moved {self.distance_m * 100:.1f} cm at {t:.2f} s", goal)
 
 
