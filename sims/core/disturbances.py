@@ -274,6 +274,9 @@ class Delayed:
     def set_goal(self, goal: Goal) -> None:
         self.inner.set_goal(goal)
 
+    def __getattr__(self, name: str) -> Any:  # what else the delayed driver offers (a label, a preview)
+        return getattr(self.__dict__["inner"], name)
+
 
 @dataclass
 class GoalMoved(Once):

@@ -26,7 +26,7 @@ import numpy as np
 
 from odeplan.data import Episode
 from sims.core.disturbances import Disturbance
-from sims.core.drivers import Driver, Labelled
+from sims.core.drivers import Driver
 from sims.core.faults import DivergenceGuard, FaultLog
 from sims.core.goal import Goal
 from sims.core.recording import EpisodeBuffer
@@ -223,8 +223,8 @@ def _run_episode(
         if frame_start and target_noise > 0:
             noise[: env.position_dims] = rng.normal(0.0, target_noise, env.position_dims)
         if buffer is not None and frame_start:
-            label = driver.label(t) if isinstance(driver, Labelled) else last  # DAgger: the expert's target
-            buffer.step(env.observe(), t, env.physics_state(), label)
+            labeller = getattr(driver, "label", None)  # DAgger (``Labelled``): the expert's target is recorded
+            buffer.step(env.observe(), t, env.physics_state(), last if labeller is None else labeller(t))
         errors.append(env.target_error(last))
         env.control_step(np.clip(last + noise, lo, hi) if target_noise > 0 else last)
         step += 1

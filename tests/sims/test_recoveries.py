@@ -62,3 +62,16 @@ def test_demonstrations_with_disturbances_show_the_expert_recovering(tmp_path):
     k = int(np.argmax(jumps))
     assert jumps[k] == pytest.approx(0.05, abs=0.01) and displaced.timestamps[k + 1] == pytest.approx(2.0, abs=0.06)
     assert displaced.success  # the expert recovered and the recording holds how
+
+
+def test_dagger_labels_survive_a_delaying_disturbance(tmp_path):
+    """Late plans wrap the acting driver; the recording still holds the expert's labels."""
+    path = tmp_path / "late.hdf5"
+    collect("push", 1, path, image_size=0, seed=10600, progress=False, driver="bc", disturbances="late")
+    episode = EpisodeReader(path).episode(0)
+    env = PandaLoop("push")
+    expert = make_expert(env.env)
+    expert.reset({k: v[0] for k, v in episode.obs.items()})
+    labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
+    np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
+    env.close()
