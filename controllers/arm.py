@@ -26,7 +26,9 @@ class ArmState:
     mass_matrix: (n, n) joint-space inertia [kg m²] (armature included);
     bias: (n,) forces that the motors must cancel to hold q̈ = 0: Coriolis,
     centrifugal and gravity minus passive (damping, springs) [Nm];
-    gripper: opening of the gripper [m]; gripper_vel: its rate [m/s].
+    gripper: opening of the gripper [m]; gripper_vel: its rate [m/s];
+    external: (n,) joint torques the surroundings exert [Nm] (contacts, end stops), as a
+    joint-torque sensor estimates them, one control step old; None when unknown.
     """
 
     q: np.ndarray
@@ -35,6 +37,7 @@ class ArmState:
     bias: np.ndarray
     gripper: float = 0.0
     gripper_vel: float = 0.0
+    external: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -154,10 +157,12 @@ class Arm:
             mass = self._mass[s, s].copy()
             b = data.qfrc_bias[s] - data.qfrc_passive[s]
             q, qd = data.qpos[self._qpos].copy(), data.qvel[s].copy()
+            external = data.qfrc_constraint[s].copy()
         else:
             ix = np.ix_(self.dof_idx, self.dof_idx)
             mass, b = self._mass[ix], data.qfrc_bias[self.dof_idx] - data.qfrc_passive[self.dof_idx]
             q, qd = data.qpos[self.qpos_idx], data.qvel[self.dof_idx]
+            external = data.qfrc_constraint[self.dof_idx]
         g = gv = 0.0
         if self.gripper is not None:
             qpos, qvel = data.qpos, data.qvel
@@ -166,7 +171,7 @@ class Arm:
                 g += float(qpos[i])
             for i in self._gripper_dofs:
                 gv += float(qvel[i])
-        return ArmState(q=q, qd=qd, mass_matrix=mass, bias=b, gripper=g, gripper_vel=gv)
+        return ArmState(q=q, qd=qd, mass_matrix=mass, bias=b, gripper=g, gripper_vel=gv, external=external)
 
     def check_state(self, state: ArmState) -> None:
         """Raise InputError unless ``state`` has this arm's shapes and finite values."""

@@ -8,6 +8,13 @@ with the torques given by the rigid-body dynamics τ = M(q) q̈ + h(q, q̇)::
                |q̇ + q̈ dt| ≤ v_max              (velocity after the step)
                next velocity lets the joint stop before q_min/q_max (braking margin)
 
+Contacts are not in the model: a hand pressed on a plate can push the Panda's wrist past
+its range while the QP, blind to the push, reports solved. So where the state carries the
+external joint torques (``ArmState.external``, as a joint-torque sensor estimates them), a
+joint within ``limit_guard`` of its range that the surroundings push toward it has that
+push counted in its bias: its motor cancels it, within 80 % of its torque limit. Pushes
+away from a range, or far from one, stay uncompensated, so contacts remain compliant.
+
 The gripper, a single force-driven opening, is a clipped PD law beside the QP.
 A solver failure or an infeasible QP never raises: the command falls back to
 gravity compensation with damping, clipped to the torque limits, and says so in
@@ -20,6 +27,7 @@ the robot; unvalidated, a non-finite gripper opening gives zero gripper force.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -60,7 +68,8 @@ class TrackerConfig:
     (direct, default) or 'qp:<backend>'; gripper_kp [N/m], gripper_kd [N s/m];
     fallback_damping [Nm s/rad] for the safe fallback; unconstrained_shortcut: on the
     default OSQP path, return the unconstrained minimiser without calling OSQP when it
-    already meets every constraint (it is then the exact optimum).
+    already meets every constraint (it is then the exact optimum); limit_guard [rad]:
+    distance to a joint range within which an external push toward it is cancelled.
     """
 
     kp: float | tuple[float, ...] = 400.0
@@ -74,6 +83,7 @@ class TrackerConfig:
     gripper_kd: float = 10.0
     fallback_damping: float = 5.0
     unconstrained_shortcut: bool = True
+    limit_guard: float = 0.06
 
     def __post_init__(self) -> None:
         # The gripper's derivative term is explicit: keep gripper_kd · dt well below twice the
@@ -82,7 +92,7 @@ class TrackerConfig:
             raise ConfigError(f"dt must be in (0, 0.1] s, got {self.dt}")
         if not (np.isfinite(self.regularisation) and self.regularisation > 0):
             raise ConfigError(f"regularisation must be positive and finite, got {self.regularisation}")
-        for name in ("gripper_kp", "gripper_kd", "fallback_damping"):
+        for name in ("gripper_kp", "gripper_kd", "fallback_damping", "limit_guard"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be non-negative and finite, got {v}")
@@ -176,6 +186,22 @@ class QPTracker:
             return self.kp * (q_star - state.q) - self.kd * state.qd
         return self.kp * (q_star - state.q) + self.kd * (target.qd - state.qd)
 
+    def guarded(self, state: ArmState) -> ArmState:
+        """``state`` with the external push toward a nearby joint range counted in the bias, so
+        the motor cancels it (up to 80 % of its torque limit); the state itself when none."""
+        ext = state.external
+        if ext is None or not is_finite(ext):
+            return state
+        guard = self.config.limit_guard
+        near_hi = (self.arm.q_max - state.q < guard) & (ext > 0)
+        near_lo = (state.q - self.arm.q_min < guard) & (ext < 0)
+        mask = near_hi | near_lo
+        if not mask.any():
+            return state
+        cap = 0.8 * self.arm.tau_max
+        push = np.where(mask, np.clip(ext, -cap, cap), 0.0)
+        return dataclasses.replace(state, bias=state.bias - push)
+
     def build(self, state: ArmState, target: TrackingTarget) -> QPProblem:
         """The QP of this control step over q̈ (n,), without solving it."""
         n = self.arm.n
@@ -218,6 +244,7 @@ class QPTracker:
             self.check_target(target)
         if not math.isfinite(float(state.q @ state.q + state.qd @ state.qd + state.bias @ state.bias)):
             return self.fallback(state, "non-finite state (a diverged simulation?)")
+        state = self.guarded(state)
         grip = self.gripper_force(state, target.gripper)
         if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:
             solution = self._fused.solve(state, self.reference_acceleration(state, target), self.config.dt)

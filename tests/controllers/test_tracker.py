@@ -262,3 +262,41 @@ def test_bad_input_and_configuration_raise_typed_errors(panda):
         make_solver("gurobi")
     with pytest.raises(UnknownNameError, match="not installed"):
         make_solver("qp:no_such_solver")
+
+
+# A posture from behaviour cloning on PickPlace (seed 5008): the hand rests on the plate, the
+# wrist (joint 6) 5 cm·rad from its upper range, and the target presses the hand further down.
+PRESSED_QPOS = [0.34075, 0.81945, 0.11528, -2.13955, 0.27759, 3.70342, 1.17358, 0.00001, -0.00001,
+                0.46938, -0.18923, 0.02, 0.97999, 0.0, 0.0, -0.19905]  # fmt: skip
+PRESSED_QVEL = [0.07606, 0.11879, 0.03463, -0.00515, 0.25367, 0.47964, -0.27778]
+PRESSING_TARGET = [0.33623, 0.93574, 0.12152, -2.09643, 0.27686, 3.69293, 1.16645]
+
+
+@pytest.mark.parametrize("guard", [0.06, 0.0])
+def test_a_contact_does_not_push_a_joint_past_its_range(guard):
+    """The plate pushes the wrist toward its range harder than the QP, blind to contacts,
+    brakes it: without the guard the wrist ends on its end stop; with it, the motor cancels the
+    measured push and the wrist stays clear by half the braking margin."""
+    from sims.panda.env import PandaEnv
+
+    env = PandaEnv("pickplace", image_size=0)
+    env.reset(seed=5008)
+    model, data, arm = env.model, env.data, env.arm
+    data.qpos[:] = PRESSED_QPOS
+    data.qvel[:] = 0.0
+    data.qvel[:7] = PRESSED_QVEL
+    mujoco.mj_forward(model, data)
+    tracker = QPTracker(arm, TrackerConfig(limit_guard=guard))
+    target = TrackingTarget(np.array(PRESSING_TARGET), gripper=0.0)
+    clearance = np.inf
+    for _ in range(round(2.0 / DT)):
+        mujoco.mj_step1(model, data)
+        tracker.apply(tracker.command(arm.read_state(data), target), data)
+        mujoco.mj_step2(model, data)
+        q = data.qpos[:7]
+        clearance = min(clearance, float(np.min(np.minimum(q - arm.q_min, arm.q_max - q))))
+    env.close()
+    if guard:
+        assert clearance >= TrackerConfig().position_margin / 2, f"the wrist came within {clearance:.4f} rad"
+    else:
+        assert clearance < 0.005, "the scenario no longer pushes the wrist to its range"
