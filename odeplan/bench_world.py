@@ -122,7 +122,7 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     backbone: Any
     frames: list[np.ndarray] | None = None
     if backbone_dir is None:
-        backbone, episodes, stamps = state_episodes(data)
+        backbone, episodes, stamps, _ = state_episodes(data)
     else:
         from odeplan.backbones.images import image_training_set
 

@@ -30,7 +30,7 @@ from torch import nn
 from tqdm import tqdm
 
 from odeplan import checkpoint
-from odeplan.backbones.state import StateBackbone
+from odeplan.backbones.state import STD_FLOOR, StateBackbone
 from odeplan.data import IMAGE_KEY
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler
@@ -103,11 +103,16 @@ def size_preset(size: str) -> SizePreset:
     return SIZES[size]
 
 
-def sampler_for(config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray]) -> TargetSampler:
-    """The target sampler that ``config`` describes (horizon, τ range, windows per episode)."""
+def sampler_for(
+    config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray],
+    input_noise: np.ndarray | None = None,
+) -> TargetSampler:  # fmt: skip
+    """The target sampler that ``config`` describes (horizon, τ range, windows per episode),
+    with ``input_noise`` (token units) on the observation each sample starts from."""
     return TargetSampler(
-        episodes, timestamps, horizon_s=config.horizon_s, tau_max=config.tau_max, windows=config.windows
-    )
+        episodes, timestamps, horizon_s=config.horizon_s, tau_max=config.tau_max, windows=config.windows,
+        input_noise=input_noise,
+    )  # fmt: skip
 
 
 def schedules(config: TrainConfig) -> tuple[Any, Any]:
@@ -319,46 +324,55 @@ def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def state_episodes(
-    path: str | Path, keys: tuple[str, ...] | None = None
-) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray]]:
-    """The state backbone fitted on an episode file, its episodes as tokens (T, 1, C) and
-    their timestamps."""
+    path: str | Path, keys: tuple[str, ...] | None = None, std_floor: float = STD_FLOOR,
+    obs_noise: dict[str, float] | None = None,
+) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray], np.ndarray | None]:  # fmt: skip
+    """The state backbone fitted on an episode file (std floored at ``std_floor``), its
+    episodes as tokens (T, 1, C), their timestamps, and ``obs_noise`` (std per key, in its
+    units) as token noise (C,) (None without)."""
     from odeplan.backbones.state import DEFAULT_KEYS
     from odeplan.data import EpisodeReader
 
     episodes = list(EpisodeReader(path).episodes())
     if not episodes:
         raise UsageError(f"{path} holds no episodes")
-    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS)
+    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS, std_floor)
     tokens = [backbone.encode(e.obs).numpy() for e in episodes]
-    return backbone, tokens, [e.timestamps for e in episodes]
+    noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
+    return backbone, tokens, [e.timestamps for e in episodes], noise
 
 
 def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
-    state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY,
+    state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float = STD_FLOOR,
+    obs_noise: tuple[tuple[str, float], ...] = (),
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
     ``state_keys``: the observation keys a state model reads (the Panda layout's by default:
     any file's own, a robomimic or LIBERO one, needs no conversion); ``image_key``: the key of
-    the camera frames a pixel model reads."""
+    the camera frames a pixel model reads; ``std_floor`` [m or rad]: the floor of a state
+    model's normalisation; ``obs_noise`` ((key, std) pairs in each key's units): noise on the
+    state each training sample starts from (state models)."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
     preset = size_preset(size)
     frames: list[np.ndarray] | None = None
+    noise: np.ndarray | None = None
     backbone: Any
     if obs == "pixels":
         from odeplan.backbones.images import image_training_set
 
+        if obs_noise:
+            raise UsageError("obs_noise is for state models (names of state keys); a pixel model got it")
         if not backbone_dir:
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
-        backbone, episodes, stamps = state_episodes(data, state_keys)
+        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise))
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
     held_out = max(1, len(episodes) // 10)
@@ -370,7 +384,7 @@ def train_world_model(
         LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity),
         config,
         backbone,
-        sampler_for(config, train_eps, train_ts),
+        sampler_for(config, train_eps, train_ts, noise),
         Path(out),
     )
     if resume:

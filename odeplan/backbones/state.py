@@ -2,7 +2,10 @@
 
 Fitted once on the demonstrations (mean and std per dimension over every frame);
 its decoder is the inverse map. Fixed, not learned: the PT-Flow targets ṡ are
-computed in this space.
+computed in this space. The std is floored (``std_floor``, in the observation's own
+units): a dimension that barely varies in the demonstrations (a block's height, fingers
+held closed) would otherwise turn a few millimetres of sensor noise, or a knock, into an
+input of many standard deviations that the model never saw.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import torch
 from odeplan.exceptions import UsageError
 
 DEFAULT_KEYS = ("joint_states", "gripper_states", "ee_pos", "object_state")
+STD_FLOOR = 1e-3  # [m or rad]: the default floor of the fitted std
 
 
 class StateBackbone:
@@ -35,10 +39,24 @@ class StateBackbone:
         return 1, int(self.mean.shape[0])
 
     @staticmethod
-    def fit(observations: Sequence[Mapping[str, np.ndarray]], keys: Sequence[str] = DEFAULT_KEYS) -> StateBackbone:
-        """Per-dimension mean and std over all frames of all episodes (std floored at 1e-3)."""
+    def fit(
+        observations: Sequence[Mapping[str, np.ndarray]], keys: Sequence[str] = DEFAULT_KEYS,
+        std_floor: float = STD_FLOOR,
+    ) -> StateBackbone:  # fmt: skip
+        """Per-dimension mean and std over all frames of all episodes (std floored at ``std_floor``)."""
+        if not (np.isfinite(std_floor) and std_floor > 0):
+            raise UsageError(f"std_floor must be positive (in the observation's units), got {std_floor}")
         flat = np.concatenate([StateBackbone._concat(obs, keys) for obs in observations], axis=0)
-        return StateBackbone(keys, flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-3))
+        return StateBackbone(keys, flat.mean(axis=0), np.maximum(flat.std(axis=0), std_floor))
+
+    def token_noise(self, obs: Mapping[str, np.ndarray], noise: Mapping[str, float]) -> np.ndarray:
+        """Per-dimension std (C,) in token units of Gaussian noise of ``noise[key]`` (its own
+        units) on each named key of observations shaped like ``obs``."""
+        unknown = [k for k in noise if k not in self.keys]
+        if unknown:
+            raise UsageError(f"noise names {unknown}, which the model does not read (it reads {list(self.keys)})")
+        sigma = [np.full(np.asarray(obs[k]).shape[-1], noise.get(k, 0.0)) for k in self.keys]
+        return (np.concatenate(sigma) / self.std).astype(np.float32)
 
     @staticmethod
     def _concat(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:

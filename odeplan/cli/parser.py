@@ -139,6 +139,19 @@ def build_parser() -> argparse.ArgumentParser:
         "ee_pos,object_state; a robomimic file: robot0_joint_pos,robot0_eef_pos,object, …)",
     )
     p.add_argument("--image-key", default="agentview_rgb", help="pixels: the observation key of the camera frames")
+    p.add_argument(
+        "--std-floor",
+        type=positive_float,
+        default=1e-3,
+        help="state: floor of the normalisation's std per dimension, in its units [m or rad]",
+    )
+    p.add_argument(
+        "--obs-noise",
+        type=key_values,
+        default=(),
+        help="state: noise on the observation each sample starts from, std per key in its units, "
+        "e.g. joint_states=0.005,object_state=0.003",
+    )
     p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")

@@ -9,6 +9,8 @@
   placed correctly in time.
 - Past the last frame the state is held at the last frame and the target velocity is
   zero: the system is stationary once the goal is reached.
+- ``input_noise`` (per token dimension) perturbs s_0 alone, the observation a plan starts
+  from, so the model learns to plan from noisy sensors toward the clean path.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ class TargetSampler:
         horizon_s: float = 2.5,
         tau_max: float = 1.0,
         windows: int = 4,
+        input_noise: np.ndarray | None = None,
     ) -> None:
         if not episodes:
             raise UsageError("no episodes to sample from")
@@ -83,6 +86,12 @@ class TargetSampler:
             self.taus.append((ts - ts[0]) / horizon_s)
             self.frame_tau.append(float(np.median(np.diff(ts))) / horizon_s if len(ts) > 1 else 1.0)
         self.horizon_s, self.tau_max, self.windows = horizon_s, tau_max, windows
+        self.input_noise = None
+        if input_noise is not None and np.any(input_noise):
+            sigma = np.asarray(input_noise, dtype=np.float32)
+            if sigma.shape != self.episodes[0].shape[-1:] or not np.all(np.isfinite(sigma) & (sigma >= 0)):
+                raise UsageError(f"input_noise must be {self.episodes[0].shape[-1]} stds >= 0, got {sigma}")
+            self.input_noise = sigma
 
     def sample(self, rng: np.random.Generator, episodes: int, ahead: int = 0) -> Sample:
         """``episodes`` episodes drawn with replacement, ``windows`` samples each; with
@@ -105,6 +114,9 @@ class TargetSampler:
                 held_j = np.minimum(j, t - 1)
                 sa.append(states[held_j])
                 ta.append(taus[held_j] - taus[i0] + (j - held_j) * dtau)
+        if self.input_noise is not None:  # drawn last, so the same rng gives the same samples with or without
+            start = np.concatenate(s0)
+            s0 = [start + rng.normal(0.0, 1.0, start.shape).astype(np.float32) * self.input_noise]
         batch = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (s0, st, sd, goal, tau)]
         extra = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (sa, ta)] if ahead else [None, None]
         return Sample(*batch, *extra)

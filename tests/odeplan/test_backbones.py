@@ -22,6 +22,26 @@ def test_state_backbone_round_trip_and_errors():
         StateBackbone.fit(obs, ("a", "c"))
 
 
+def test_the_std_floor_keeps_a_nearly_constant_dimension_from_amplifying_noise():
+    """A block's height that never moves in the demonstrations: with the floor at 1 cm, 3 mm of
+    noise on it is 0.3 in token units, not the 3 it is at the old 1 mm floor."""
+    rng = np.random.default_rng(0)
+    block = np.c_[rng.normal(0.0, 0.1, 200), np.full(200, 0.02)]  # x moves, the height does not
+    obs = {"ee_pos": rng.normal(0.0, 0.1, (200, 3)), "object_state": block}
+    tight = StateBackbone.fit([obs], ("ee_pos", "object_state"))
+    floored = StateBackbone.fit([obs], ("ee_pos", "object_state"), std_floor=0.01)
+    assert tight.std[-1] == pytest.approx(1e-3) and floored.std[-1] == pytest.approx(0.01)
+    np.testing.assert_allclose(floored.std[:4], tight.std[:4])  # dimensions that move are unchanged
+    sigma = floored.token_noise(obs, {"object_state": 0.003})
+    np.testing.assert_allclose(sigma[:3], 0.0)
+    np.testing.assert_allclose(sigma[3:], 0.003 / floored.std[3:], rtol=1e-6)
+    assert sigma[-1] == pytest.approx(0.3)
+    with pytest.raises(UsageError, match="std_floor"):
+        StateBackbone.fit([obs], ("ee_pos",), std_floor=0.0)
+    with pytest.raises(UsageError, match="joint_states"):
+        floored.token_noise(obs, {"joint_states": 0.005})
+
+
 def test_conv_backbone_shapes_and_input_check():
     net = ConvBackbone(ConvConfig(image_size=16, channels=4, width=8))
     images = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)

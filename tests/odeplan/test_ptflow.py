@@ -51,6 +51,21 @@ def test_tau_comes_from_the_timestamps():
     assert torch.allclose(batch.tau[inside], frame_gap[inside] * 0.05 / 2.5, atol=1e-6)
 
 
+def test_input_noise_perturbs_only_the_state_a_sample_starts_from():
+    t = np.linspace(0.0, 5.0, 101)
+    episode = np.stack([np.sin(t), np.cos(t), t / 5], axis=-1)[:, None, :].astype(np.float32)
+    sigma = np.array([0.1, 0.0, 0.3], dtype=np.float32)
+    clean = TargetSampler([episode], [t], horizon_s=2.5, windows=400)
+    noisy = TargetSampler([episode], [t], horizon_s=2.5, windows=400, input_noise=sigma)
+    a, b = clean.sample(np.random.default_rng(1), 2), noisy.sample(np.random.default_rng(1), 2)
+    for name in ("s_t", "s_dot", "goal", "tau"):  # the targets stay the clean ones
+        torch.testing.assert_close(getattr(a, name), getattr(b, name))
+    spread = (b.s_0 - a.s_0).reshape(-1, 3).std(0).numpy()
+    np.testing.assert_allclose(spread, sigma, atol=0.02)
+    with pytest.raises(UsageError, match="input_noise"):
+        TargetSampler([episode], [t], input_noise=np.ones(2))
+
+
 def test_jvp_target_equals_the_derivative_of_the_encoder_along_the_data_path():
     model = small_model().double()
     s0 = torch.randn(2, 3, 5, dtype=torch.float64)
