@@ -5,7 +5,8 @@ seeds are run nominally and under each disturbance (``sims.core.disturbances``) 
 the loop ``odeplan run`` uses; per disturbance the JSON has its magnitudes, success rate,
 its ratio to the nominal one, time to success, limit violations, faults, diverged
 episodes, missed deadlines and the events of the first episodes. A disturbance the task
-cannot take (no goal to move on Meta-World) is listed as not applicable.
+cannot take (no goal to move on Meta-World) is listed as not applicable. A pixel checkpoint
+meets the camera's families (brightness, a knocked camera) too.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from sims import registry
-from sims.core.disturbances import Disturbance, NotApplicableError, make_disturbances
+from sims.core.disturbances import DEFAULT_SET, PIXEL_SET, Disturbance, NotApplicableError, make_disturbances
 from sims.core.drivers import POLICIES, checkpoint_obs, make_driver
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.video import write_video
@@ -37,10 +38,13 @@ def bench_robust(
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
     task = registry.check_task(task)
-    chosen = make_disturbances(disturbances, scale)
+    make_disturbances(disturbances, scale)  # bad names or scale: said before any loading
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
     obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
+    if disturbances is None and obs_kind == "pixels":
+        disturbances = ",".join((*DEFAULT_SET, *PIXEL_SET))
+    chosen = make_disturbances(disturbances, scale)
     env = registry.make_env(task, image_size=64 if obs_kind == "pixels" else 0)
     out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
                            "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,

@@ -10,8 +10,9 @@ the same disturbances for every policy. Adding one is a small class and an entry
 What an environment offers them (``sims.core.loop.LoopEnv``): ``observation_units()`` (the
 kind of quantity of every observed value), ``disturbable()`` (which of 'object', 'goal' and
 'arm' it can have moved; a disturbance needing another is not applicable there),
-``displace_object(offset)``, ``move_goal(offset)`` (the new goal) and ``shove_body()`` (the
-link an external force pushes).
+``displace_object(offset)``, ``move_goal(offset)`` (the new goal), ``shove_body()`` (the
+link an external force pushes) and, with camera frames, ``observed_camera()`` (the model and
+the id of the camera the policy sees through) and ``reobserve()`` (the observation made again).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ class NotApplicableError(SimConfigError):
 @dataclass
 class Disturbance:
     """Base: no effect. ``reset`` at the start of every episode, ``observe`` on what the driver
-    is handed, ``act`` before every control step; ``driver`` wraps the episode's driver."""
+    is handed, ``act`` before every control step; ``episode`` wraps the whole episode (the
+    driver it yields drives it; whatever it changed is put back after)."""
 
     name: ClassVar[str] = "nominal"
     needs: ClassVar[str | None] = None  # what of the world it changes (see ``LoopEnv.disturbable``)
@@ -71,7 +73,7 @@ class Disturbance:
         return None
 
     @contextmanager
-    def driver(self, driver: Any) -> Iterator[Any]:
+    def episode(self, env: Any, driver: Any) -> Iterator[Any]:
         yield driver
 
     def scaled(self, factor: float) -> Disturbance:
@@ -93,11 +95,11 @@ class SensorNoise(Disturbance):
     estimate). Dimensions that hardly move in the demonstrations get the same noise."""
 
     name: ClassVar[str] = "noise"
-    joint_rad: float = 0.001  # a joint encoder with margin (Franka's resolve ~1e-4 rad)
-    joint_vel_rad_s: float = 0.01
+    joint_rad: float = 0.005  # an encoder behind a flexible gearbox (Franka's resolve ~1e-4 rad)
+    joint_vel_rad_s: float = 0.05  # differentiated encoder readings at 1 kHz, filtered
     gripper_m: float = 0.0005
-    ee_m: float = 0.001  # forward kinematics of the noisy joints
-    ee_rad: float = 0.003
+    ee_m: float = 0.003  # a tracked marker on the hand, as a motion-capture or camera gives it
+    ee_rad: float = 0.005
     object_m: float = 0.003  # a cheap depth camera's pose estimate at under a metre
     object_rad: float = 0.02
 
@@ -222,7 +224,7 @@ class LatePlans(Disturbance):
     extra_s: float = 0.1
 
     @contextmanager
-    def driver(self, driver: Any) -> Iterator[Any]:
+    def episode(self, env: Any, driver: Any) -> Iterator[Any]:
         planner = getattr(driver, "planner", None)
         if planner is not None and hasattr(planner.config, "extra_latency_s"):
             config = planner.config
@@ -301,7 +303,7 @@ class Brightness(Disturbance):
     (pixel models; state observations are unchanged)."""
 
     name: ClassVar[str] = "brightness"
-    share: float = 0.15
+    share: float = 0.2
 
     def reset(self, env: Any, seed: int) -> None:
         super().reset(env, seed)
@@ -314,10 +316,63 @@ class Brightness(Disturbance):
         return {**obs, "agentview_rgb": image}
 
 
+@dataclass
+class CameraShift(Disturbance):
+    """The camera knocked ``shift_m`` [m] in a random direction and turned ``turn_rad`` [rad]
+    about a random axis, one draw per episode, from the first frame on (pixel models; the goal
+    image was taken before). Put back after the episode."""
+
+    name: ClassVar[str] = "camera"
+    needs: ClassVar[str | None] = "camera"
+    shift_m: float = 0.02
+    turn_rad: float = np.deg2rad(2.0)
+
+    def reset(self, env: Any, seed: int) -> None:
+        super().reset(env, seed)
+        model, cam = env.observed_camera()
+        self.fresh = env
+        if not hasattr(self, "home"):
+            self.home = model.cam_pos[cam].copy(), model.cam_quat[cam].copy()
+        pos, quat = self.home
+        direction = self.rng.normal(size=3)
+        axis = self.rng.normal(size=3)
+        turn = np.r_[np.cos(self.turn_rad / 2), np.sin(self.turn_rad / 2) * axis / np.linalg.norm(axis)]
+        model.cam_pos[cam] = pos + self.shift_m * direction / np.linalg.norm(direction)
+        model.cam_quat[cam] = _quat_mul(quat, turn)
+
+    def observe(self, obs: dict[str, np.ndarray], t: float) -> dict[str, np.ndarray]:
+        env = getattr(self, "fresh", None)
+        if env is not None:  # the episode's first frame was rendered before the knock
+            self.fresh = None
+            if "agentview_rgb" in obs:
+                obs = {**obs, "agentview_rgb": env.reobserve()["agentview_rgb"]}
+        return obs
+
+    @contextmanager
+    def episode(self, env: Any, driver: Any) -> Iterator[Any]:
+        try:
+            yield driver
+        finally:
+            if hasattr(self, "home"):
+                model, cam = env.observed_camera()
+                model.cam_pos[cam], model.cam_quat[cam] = self.home
+                del self.home
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Hamilton product a ⊗ b of quaternions (w, x, y, z)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])  # fmt: skip
+
+
 DISTURBANCES: dict[str, type[Disturbance]] = {
-    d.name: d for d in (SensorNoise, StaleObservations, ObjectDisplaced, ArmShoved, LatePlans, GoalMoved, Brightness)
+    d.name: d
+    for d in (SensorNoise, StaleObservations, ObjectDisplaced, ArmShoved, LatePlans, GoalMoved, Brightness, CameraShift)
 }
 DEFAULT_SET = ("noise", "stale", "displace", "shove", "late", "goal")
+PIXEL_SET = ("brightness", "camera")  # what only a policy that sees camera frames meets
 
 
 def make_disturbances(names: str | None, scale: float = 1.0) -> list[Disturbance]:

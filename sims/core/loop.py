@@ -78,6 +78,8 @@ class LoopEnv(Protocol):
     def move_goal(self, offset: np.ndarray) -> Goal | None: ...
     def shove_body(self) -> int: ...
 
+    # with camera frames, for ``CameraShift``: ``observed_camera() -> (MjModel, camera id)``, ``reobserve()``
+
 
 @dataclass
 class EpisodeResult:
@@ -168,7 +170,7 @@ def run_episode(
     (``sims.core.disturbances``; the same for every policy on the same seed)."""
     disturbance = disturbance or Disturbance()
     disturbance.check(env)
-    with disturbance.driver(driver) as disturbed:
+    with disturbance.episode(env, driver) as disturbed:
         return _run_episode(env, disturbed, seed, view, record, target_noise, on_divergence, disturbance)
 
 

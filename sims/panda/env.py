@@ -116,6 +116,11 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return self._renderer(data)
 
     @property
+    def camera(self) -> str:
+        """The name of the camera the observed frames come from."""
+        return self._camera
+
+    @property
     def time(self) -> float:
         return float(self.data.time)
 

@@ -119,6 +119,8 @@ class PandaLoop:
     def disturbable(self) -> set[str]:
         task = type(self.env.task)  # a task that overrides a hook of Task supports it
         what = {"arm"}
+        if self.image_size:
+            what.add("camera")
         if task.displace is not Task.displace:
             what.add("object")
         if task.move_goal is not Task.move_goal:
@@ -139,6 +141,16 @@ class PandaLoop:
         mujoco.mj_forward(env.model, env.data)
         self._obs = None
         return env.refresh_goal()
+
+    def observed_camera(self) -> tuple[Any, int]:
+        """The model and the id of the camera whose frames the policy sees."""
+        model = self.env.model
+        return model, int(model.camera(self.env.camera).id)
+
+    def reobserve(self) -> dict[str, np.ndarray]:
+        """The observation made afresh (the camera was moved since it was made)."""
+        self._obs = None
+        return self.observe()
 
     def shove_body(self) -> int:
         """The hand: the body that carries the gripper's site."""

@@ -9,6 +9,7 @@ import pytest
 
 from sims.core.disturbances import (
     ArmShoved,
+    CameraShift,
     Delayed,
     GoalMoved,
     LatePlans,
@@ -43,7 +44,8 @@ def test_sensor_noise_is_the_same_on_the_same_seed_and_scaled_by_kind_of_quantit
             np.testing.assert_array_equal(a[key], b[key])
     assert not np.array_equal(draws[0][0]["joint_states"], draws[2][0]["joint_states"])
     errors = {k: np.std([d[k] - obs[k] for d in draws[0]], axis=0) for k in obs}
-    np.testing.assert_allclose(errors["joint_states"], 0.001, rtol=0.3)  # [rad]
+    np.testing.assert_allclose(errors["joint_states"], 0.005, rtol=0.3)  # [rad]
+    np.testing.assert_allclose(errors["ee_pos"], 0.003, rtol=0.3)  # [m]
     np.testing.assert_allclose(errors["object_state"][[0, 1, 2, 4, 5]], 0.003, rtol=0.3)  # [m]
     assert errors["object_state"][3] == pytest.approx(0.02, rel=0.3)  # the block's yaw [rad]
     assert all(abs(np.linalg.norm(d["ee_ori"]) - 1) < 1e-12 for d in draws[0])  # still a unit quaternion
@@ -124,6 +126,33 @@ def test_goal_moved_tells_the_planner_and_moves_the_target_region(push):
     assert 0.0 < np.linalg.norm(target - original) <= 0.06 + 1e-9
     driver.planner.reset(push.goal.observation())
     assert not np.allclose(goal_tokens.numpy(), driver.planner.goal.numpy())  # the planner plans to the new goal
+
+
+def test_camera_shift_moves_the_camera_by_its_distance_and_angle_and_is_put_back():
+    env = PandaLoop("push", image_size=64)
+    model, cam = env.observed_camera()
+    home_pos, home_quat = model.cam_pos[cam].copy(), model.cam_quat[cam].copy()
+    nominal = env.reset(1000)["agentview_rgb"]
+    frames, poses = [], []
+    shift = CameraShift()
+    for seed in (1000, 1000, 1001):
+        with shift.episode(env, None):
+            obs = env.reset(seed)
+            shift.reset(env, seed)
+            frames.append(shift.observe(obs, 0.0)["agentview_rgb"])
+            poses.append((model.cam_pos[cam].copy(), model.cam_quat[cam].copy()))
+        np.testing.assert_array_equal(model.cam_pos[cam], home_pos)  # put back after the episode
+        np.testing.assert_array_equal(model.cam_quat[cam], home_quat)
+    pos, quat = poses[0]
+    assert np.linalg.norm(pos - home_pos) == pytest.approx(0.02)
+    angle = 2 * np.arccos(min(1.0, abs(float(quat @ home_quat)) / np.linalg.norm(quat)))
+    assert angle == pytest.approx(np.deg2rad(2.0), rel=1e-6)
+    np.testing.assert_array_equal(frames[0], frames[1])  # the same seed, the same knock
+    assert not np.array_equal(frames[0], frames[2])
+    assert np.abs(frames[0].astype(int) - nominal.astype(int)).mean() > 1.0  # the first frame sees it
+    env.close()
+    with pytest.raises(NotApplicableError, match="camera"):
+        CameraShift().check(PandaLoop("push"))  # a state policy sees no camera
 
 
 def test_what_a_task_cannot_take_is_said_before_the_episode():
