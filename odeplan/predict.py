@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -97,33 +98,42 @@ def plot_states(path: str | Path, world: ODEWorld, real: np.ndarray, predicted: 
     return _save(fig, plt, path)
 
 
-def plot_latents(path: str | Path, world: ODEWorld, episodes: list[np.ndarray], timestamps: list[np.ndarray]) -> Path:
-    """Encoded (recorded) and integrated latent paths from each episode's first frame, in PCA,
+def plot_latents(
+    path: str | Path, world: ODEWorld, episodes: list[np.ndarray], timestamps: list[np.ndarray],
+    anchors: Sequence[int] = (0,),
+) -> Path:  # fmt: skip
+    """Encoded (recorded) and integrated latent paths of each episode from each anchor frame
+    (the first by default; a disturbed episode: one before the disturbance, one after), in PCA,
     with v_θ at points of the integrated path as arrows."""
     plt = _pyplot()
-    encoded, integrated, arrows = [], [], []
+    encoded, integrated, arrows, labels = [], [], [], []
     with torch.inference_mode():
-        for states, ts in zip(episodes, timestamps, strict=True):
-            s_0, goal = torch.from_numpy(states[:1]), torch.from_numpy(states[-1:])
-            rec = world.model.encode(torch.from_numpy(states), s_0.expand(len(states), -1, -1)).flatten(1).numpy()
-            taus = torch.from_numpy(((ts - ts[0]) / world.horizon_s).astype(np.float32))
-            z = world.latents(s_0, goal, taus)[:, 0]
-            z_0, c = world.model.encode(s_0, s_0), world.model.encode_goal(goal, s_0)
-            v = world.model.velocity(z, taus, z_0.expand(len(z), -1, -1), c.expand(len(z), -1, -1))
-            encoded.append(rec)
-            integrated.append(z.flatten(1).numpy())
-            arrows.append(v.flatten(1).numpy())
+        for e, (states, ts) in enumerate(zip(episodes, timestamps, strict=True)):
+            for a in anchors:
+                if not 0 <= a < len(states) - 1:
+                    raise UsageError(f"latent anchor {a} out of range; the episode has {len(states)} frames")
+                rest, times = states[a:], ts[a:]
+                s_0, goal = torch.from_numpy(rest[:1]), torch.from_numpy(rest[-1:])
+                rec = world.model.encode(torch.from_numpy(rest), s_0.expand(len(rest), -1, -1)).flatten(1).numpy()
+                taus = torch.from_numpy(((times - times[0]) / world.horizon_s).astype(np.float32))
+                z = world.latents(s_0, goal, taus)[:, 0]
+                z_0, c = world.model.encode(s_0, s_0), world.model.encode_goal(goal, s_0)
+                v = world.model.velocity(z, taus, z_0.expand(len(z), -1, -1), c.expand(len(z), -1, -1))
+                encoded.append(rec)
+                integrated.append(z.flatten(1).numpy())
+                arrows.append(v.flatten(1).numpy())
+                labels.append(f"episode {e}, from frame {a}" if len(episodes) > 1 else f"from frame {a}")
     points = np.concatenate(encoded + integrated)
     mean = points.mean(axis=0)
     _, _, vt = np.linalg.svd(points - mean, full_matrices=False)
     basis = vt[:2].T
     fig, ax = plt.subplots(figsize=(6, 5))
-    colours = plt.cm.viridis(np.linspace(0, 1, len(episodes)))
+    colours = plt.cm.viridis(np.linspace(0, 1, len(encoded)))
     for e, colour in enumerate(colours):
         a = (encoded[e] - mean) @ basis
         b = (integrated[e] - mean) @ basis
         d = arrows[e] @ basis
-        ax.plot(a[:, 0], a[:, 1], color=colour, alpha=0.5, linewidth=1)
+        ax.plot(a[:, 0], a[:, 1], color=colour, alpha=0.5, linewidth=1, label=labels[e] if len(anchors) > 1 else None)
         ax.plot(b[:, 0], b[:, 1], color=colour, linestyle="--", linewidth=1.5)
         k = slice(None, None, max(1, len(b) // 12))
         ax.quiver(
@@ -132,6 +142,8 @@ def plot_latents(path: str | Path, world: ODEWorld, episodes: list[np.ndarray], 
     ax.set_xlabel("PC 1")
     ax.set_ylabel("PC 2")
     ax.set_title("latent paths: encoded (solid), integrated (dashed), v_θ (arrows)", fontsize=9)
+    if len(anchors) > 1:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, plt, path)
 

@@ -32,6 +32,17 @@ def key_list(text: str) -> tuple[str, ...]:
     return keys
 
 
+def int_list(text: str) -> tuple[int, ...]:
+    """Comma-separated non-negative integers, e.g. ``0,45`` (frame indices)."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated frame indices, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated frame indices >= 0, got {text!r}")
+    return values
+
+
 def key_values(text: str) -> tuple[tuple[str, float], ...]:
     """Comma-separated ``key=number`` pairs, e.g. ``joint_states=0.001,object_state=0.003``."""
     pairs = []

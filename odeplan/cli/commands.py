@@ -103,8 +103,11 @@ def cmd_predict(args: argparse.Namespace) -> int:
         first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
     else:
         first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
-    shown = range(min(len(tokens), 6))
-    second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
+    if args.latent_anchors:  # one episode, from several frames (before and after a disturbance)
+        second = plot_latents(out / "latents.png", world, [states], [ts], args.latent_anchors)
+    else:
+        shown = range(min(len(tokens), 6))
+        second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
     for written in (first, second):
         if written is not None:
             print(f"wrote {written}")

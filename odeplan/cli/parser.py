@@ -10,6 +10,7 @@ from odeplan.cli.args import (
     TASK_CHOICES,
     TASK_HELP,
     image_size_arg,
+    int_list,
     key_list,
     key_values,
     positive_float,
@@ -170,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=positive_int, default=64, help="frames to predict")
     p.add_argument("--fps", type=rate_arg, default=20.0, help="prediction rate [Hz] (any; not only the recorded)")
     p.add_argument("--backward", action="store_true", help="predict backward in time from the anchor")
+    p.add_argument(
+        "--latent-anchors",
+        type=int_list,
+        default=None,
+        help="frames of --episode the latent plot integrates from, e.g. 0,45 (before and after a disturbance)",
+    )
     p.add_argument("--gif", action="store_true", help="a gif instead of an mp4")
     p.add_argument("--out", default="runs/predict")
     p.set_defaults(func=cmd_predict)

@@ -102,11 +102,20 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     data = tmp_path / "reach.hdf5"
     collect("reach", 4, data, image_size=16, progress=False)
     run = tmp_path / "state"
-    assert main(["train", "--data", str(data), "--out", str(run), "--size", "ci", "--steps", "20", "--quiet"]) == 0
+    assert main(["train", "--data", str(data), "--out", str(run), "--size", "ci", "--steps", "20", "--quiet",
+                 "--std-floor", "0.01", "--obs-noise", "joint_states=0.005,object_state=0.003"]) == 0  # fmt: skip
+    config = json.loads((run / "checkpoint" / "config.json").read_text())
+    assert min(config["backbone"]["std"]) >= 0.01 - 1e-9
     assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "10",
                  "--out", str(tmp_path / "p_state")]) == 0  # fmt: skip
     assert (tmp_path / "p_state" / "states.png").stat().st_size > 1000
     assert (tmp_path / "p_state" / "latents.png").stat().st_size > 1000
+    argv = ["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--out", str(tmp_path / "p_two")]
+    assert main([*argv, "--anchor", "5", "--latent-anchors", "0,5"]) == 0  # before and after a disturbance
+    assert (tmp_path / "p_two" / "latents.png").stat().st_size > 1000
+    assert main([*argv, "--latent-anchors", "0,100000"]) == 2  # a frame the episode does not have
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--obs-noise", "wrist_force=1",
+                 "--quiet"]) == 2  # fmt: skip
     train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
     run = tmp_path / "pixels"
     argv = ["train", "--data", str(data), "--out", str(run), "--obs", "pixels", "--backbone", str(tmp_path / "conv")]
