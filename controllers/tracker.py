@@ -13,7 +13,11 @@ its range while the QP, blind to the push, reports solved. So where the state ca
 external joint torques (``ArmState.external``, as a joint-torque sensor estimates them), a
 joint within ``limit_guard`` of its range that the surroundings push toward it has that
 push counted in its bias: its motor cancels it, within 80 % of its torque limit. Pushes
-away from a range, or far from one, stay uncompensated, so contacts remain compliant.
+away from a range, or far from one, stay uncompensated, so contacts remain compliant. A push
+can be more than a motor has (a hand pressed on a tilted cube loaded the wrist with 14 Nm):
+so once the surroundings load any joint beyond ``contact_yield[0]`` of its torque limit the
+arm yields, the PD pull toward q* fading to nothing at ``contact_yield[1]``, and stops
+pressing into what it touches (the scripted experts never load a joint past 0.35 of it).
 
 The gripper, a single force-driven opening, is a clipped PD law beside the QP.
 A solver failure or an infeasible QP never raises: the command falls back to
@@ -69,7 +73,9 @@ class TrackerConfig:
     fallback_damping [Nm s/rad] for the safe fallback; unconstrained_shortcut: on the
     default OSQP path, return the unconstrained minimiser without calling OSQP when it
     already meets every constraint (it is then the exact optimum); limit_guard [rad]:
-    distance to a joint range within which an external push toward it is cancelled.
+    distance to a joint range within which an external push toward it is cancelled;
+    contact_yield: (start, full) shares of a joint's torque limit, loaded by the
+    surroundings, over which the arm yields (None: never).
     """
 
     kp: float | tuple[float, ...] = 400.0
@@ -84,6 +90,7 @@ class TrackerConfig:
     fallback_damping: float = 5.0
     unconstrained_shortcut: bool = True
     limit_guard: float = 0.06
+    contact_yield: tuple[float, float] | None = (0.5, 1.0)
 
     def __post_init__(self) -> None:
         # The gripper's derivative term is explicit: keep gripper_kd · dt well below twice the
@@ -92,6 +99,12 @@ class TrackerConfig:
             raise ConfigError(f"dt must be in (0, 0.1] s, got {self.dt}")
         if not (np.isfinite(self.regularisation) and self.regularisation > 0):
             raise ConfigError(f"regularisation must be positive and finite, got {self.regularisation}")
+        if self.contact_yield is not None:
+            start, full = self.contact_yield
+            if not (0 < start < full and math.isfinite(full)):
+                raise ConfigError(
+                    f"contact_yield must be (start, full) with 0 < start < full, got {self.contact_yield}"
+                )
         for name in ("gripper_kp", "gripper_kd", "fallback_damping", "limit_guard"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -180,11 +193,26 @@ class QPTracker:
             raise InputError(f"target.gripper must be a finite opening [m], got {target.gripper}")
 
     def reference_acceleration(self, state: ArmState, target: TrackingTarget) -> np.ndarray:
-        """q̈* = Kp (q* − q) + Kd (q̇* − q̇), with q* clipped into the joint ranges less the margin."""
+        """q̈* = Kp (q* − q) + Kd (q̇* − q̇), with q* clipped into the joint ranges less the margin
+        and drawn toward q while the arm yields to a contact (``pull``)."""
         q_star = np.minimum(np.maximum(target.q, self._q_lo), self._q_hi)
+        share = self.pull(state)
+        if share < 1.0:
+            q_star = state.q + share * (q_star - state.q)
         if target.qd is None:
             return self.kp * (q_star - state.q) - self.kd * state.qd
         return self.kp * (q_star - state.q) + self.kd * (target.qd - state.qd)
+
+    def pull(self, state: ArmState) -> float:
+        """The share of the PD pull toward q* left under the measured contact load: 1 while every
+        joint's external torque is below ``contact_yield[0]`` of its torque limit, 0 from
+        ``contact_yield[1]`` on (the arm stops pressing into what it touches)."""
+        ext = state.external
+        if ext is None or self.config.contact_yield is None or not is_finite(ext):
+            return 1.0
+        start, full = self.config.contact_yield
+        load = float(np.max(np.abs(ext) / self.arm.tau_max))
+        return min(max((full - load) / (full - start), 0.0), 1.0)
 
     def guarded(self, state: ArmState) -> ArmState:
         """``state`` with the external push toward a nearby joint range counted in the bias, so

@@ -254,6 +254,10 @@ def test_bad_input_and_configuration_raise_typed_errors(panda):
         QPTracker(arm, TrackerConfig(kp=-1.0))
     with pytest.raises(ConfigError, match="dt"):
         TrackerConfig(dt=0.0)
+    with pytest.raises(ConfigError, match="contact_yield"):
+        TrackerConfig(contact_yield=(1.0, 0.5))
+    with pytest.raises(ConfigError, match="limit_guard"):
+        TrackerConfig(limit_guard=-0.1)
     with pytest.raises(UnknownNameError, match="unknown joint 'elbow'"):
         from controllers import Arm
 
@@ -264,30 +268,48 @@ def test_bad_input_and_configuration_raise_typed_errors(panda):
         make_solver("qp:no_such_solver")
 
 
-# A posture from behaviour cloning on PickPlace (seed 5008): the hand rests on the plate, the
-# wrist (joint 6) 5 cm·rad from its upper range, and the target presses the hand further down.
-PRESSED_QPOS = [0.34075, 0.81945, 0.11528, -2.13955, 0.27759, 3.70342, 1.17358, 0.00001, -0.00001,
-                0.46938, -0.18923, 0.02, 0.97999, 0.0, 0.0, -0.19905]  # fmt: skip
-PRESSED_QVEL = [0.07606, 0.11879, 0.03463, -0.00515, 0.25367, 0.47964, -0.27778]
-PRESSING_TARGET = [0.33623, 0.93574, 0.12152, -2.09643, 0.27686, 3.69293, 1.16645]
+# Postures from PickPlace where contacts load the wrist (joint 6, 12 Nm) toward its upper range
+# while the target presses on: behaviour cloning's seed 5008 (the hand on the plate) and the
+# planner's seed 3084 (the hand on the tilted cube, pushing with 14 Nm, more than the motor has).
+PRESSED = {
+    "hand on plate": (5008, [0.34075, 0.81945, 0.11528, -2.13955, 0.27759, 3.70342, 1.17358, 0.00001, -0.00001,
+                             0.46938, -0.18923, 0.02, 0.97999, 0.0, 0.0, -0.19905],
+                      [0.07606, 0.11879, 0.03463, -0.00515, 0.25367, 0.47964, -0.27778],
+                      [0.33623, 0.93574, 0.12152, -2.09643, 0.27686, 3.69293, 1.16645]),
+    "hand on cube": (3084, [-0.54995, 0.80581, 0.1431, -2.23575, -0.77901, 3.7225, 0.22739, 0.02036, 0.019,
+                            0.5694, -0.08585, 0.03936, 0.63538, 0.56753, 0.04061, 0.52208],
+                     [-0.09161, 0.05435, 0.00998, 0.1171, -0.30967, 0.01637, 0.24497, -0.01023, 0.01324,
+                      0.00299, -0.0026, 0.00334, 0.0315, -0.03387, 0.10048],
+                     [-0.51311, 0.89956, 0.10938, -2.23158, -0.81502, 3.7525, 0.24049]),
+}  # fmt: skip
+GUARDS = {
+    "both": TrackerConfig(),
+    "neither": TrackerConfig(limit_guard=0.0, contact_yield=None),
+    "no yield": TrackerConfig(contact_yield=None),
+}
 
 
-@pytest.mark.parametrize("guard", [0.06, 0.0])
-def test_a_contact_does_not_push_a_joint_past_its_range(guard):
-    """The plate pushes the wrist toward its range harder than the QP, blind to contacts,
-    brakes it: without the guard the wrist ends on its end stop; with it, the motor cancels the
-    measured push and the wrist stays clear by half the braking margin."""
+@pytest.mark.parametrize(
+    ("scene", "guards", "holds"),
+    [("hand on plate", "both", True), ("hand on plate", "neither", False),
+     ("hand on cube", "both", True), ("hand on cube", "no yield", False)],
+)  # fmt: skip
+def test_a_contact_does_not_push_a_joint_past_its_range(scene, guards, holds):
+    """The QP, blind to contacts, does not brake the wrist against them. With the guard its motor
+    cancels the measured push near the range; where the push is beyond the motor, the arm
+    yields (stops pressing) too. Without them the wrist ends on its end stop."""
     from sims.panda.env import PandaEnv
 
+    seed, qpos, qvel, q_target = PRESSED[scene]
     env = PandaEnv("pickplace", image_size=0)
-    env.reset(seed=5008)
+    env.reset(seed=seed)
     model, data, arm = env.model, env.data, env.arm
-    data.qpos[:] = PRESSED_QPOS
+    data.qpos[:] = qpos
     data.qvel[:] = 0.0
-    data.qvel[:7] = PRESSED_QVEL
+    data.qvel[: len(qvel)] = qvel
     mujoco.mj_forward(model, data)
-    tracker = QPTracker(arm, TrackerConfig(limit_guard=guard))
-    target = TrackingTarget(np.array(PRESSING_TARGET), gripper=0.0)
+    tracker = QPTracker(arm, GUARDS[guards])
+    target = TrackingTarget(np.array(q_target), gripper=0.0)
     clearance = np.inf
     for _ in range(round(2.0 / DT)):
         mujoco.mj_step1(model, data)
@@ -296,7 +318,7 @@ def test_a_contact_does_not_push_a_joint_past_its_range(guard):
         q = data.qpos[:7]
         clearance = min(clearance, float(np.min(np.minimum(q - arm.q_min, arm.q_max - q))))
     env.close()
-    if guard:
+    if holds:
         assert clearance >= TrackerConfig().position_margin / 2, f"the wrist came within {clearance:.4f} rad"
     else:
         assert clearance < 0.005, "the scenario no longer pushes the wrist to its range"
