@@ -104,15 +104,12 @@ def size_preset(size: str) -> SizePreset:
 
 
 def sampler_for(
-    config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray],
-    input_noise: np.ndarray | None = None,
-) -> TargetSampler:  # fmt: skip
+    config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray], noise: np.ndarray | None = None
+) -> TargetSampler:
     """The target sampler that ``config`` describes (horizon, τ range, windows per episode),
-    with ``input_noise`` (token units) on the observation each sample starts from."""
-    return TargetSampler(
-        episodes, timestamps, horizon_s=config.horizon_s, tau_max=config.tau_max, windows=config.windows,
-        input_noise=input_noise,
-    )  # fmt: skip
+    with ``noise`` (token units) on the observation each sample starts from."""
+    c = config
+    return TargetSampler(episodes, timestamps, c.horizon_s, tau_max=c.tau_max, windows=c.windows, input_noise=noise)
 
 
 def schedules(config: TrainConfig) -> tuple[Any, Any]:
@@ -351,11 +348,10 @@ def train_world_model(
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
-    ``state_keys``: the observation keys a state model reads (the Panda layout's by default:
-    any file's own, a robomimic or LIBERO one, needs no conversion); ``image_key``: the key of
-    the camera frames a pixel model reads; ``std_floor`` [m or rad]: the floor of a state
-    model's normalisation; ``obs_noise`` ((key, std) pairs in each key's units): noise on the
-    state each training sample starts from (state models)."""
+    ``state_keys``: the keys a state model reads (any file's own: robomimic, LIBERO);
+    ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
+    floor of a state model's normalisation; ``obs_noise`` ((key, std) pairs in each key's
+    units): noise on the state each training sample starts from (state models)."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
