@@ -10,8 +10,12 @@ receding-horizon form used in closed loop:
 - its compute time δ is measured; the plan takes effect δ after its observation
   (until then the previous plan keeps serving targets, so the control loop never
   waits), and a plan slower than the replanning period counts as a missed deadline;
-- latency is compensated: the grid is integrated ahead by the running estimate of δ,
-  so the first target belongs to the instant the plan takes effect;
+- a plan's targets are stamped with absolute times, so the plan in force at t + δ serves
+  the target it planned for t + δ: latency is accounted for without moving the grid.
+  (``compensate_latency`` integrates the grid ahead by the running estimate of δ instead;
+  the heads then see a latent from later than their proprioception, and under 0.1 s of
+  extra latency Push fell from 15/20 to 6/20 and PickPlace from 19/20 to 0/20 with it, on
+  choice seeds: off by default);
 - a new plan is warm-started from the previous one: its targets are blended into
   the previous plan's over ``blend_s`` so the tracker sees no jump at a replan;
 - ``Plan.target_at(t)`` serves targets at any time, linearly interpolated between
@@ -41,7 +45,8 @@ from odeplan.world import ODEWorld
 class PlannerConfig:
     """replan_dtau: τ between plans; method/step: the ODE solver and its τ step (None: the
     ones the inverse-dynamics head was trained with);
-    compensate_latency: integrate ahead by the estimated compute time; blend_s [s]: how
+    compensate_latency: integrate ahead by the estimated compute time (off: see the module
+    docstring); blend_s [s]: how
     long a new plan is blended in from the previous one; decode: also decode the
     subgoals to feature tokens (for videos; costs a decoder pass); open_loop: the baseline
     that integrates one latent trajectory from the first observation of an episode
@@ -54,7 +59,7 @@ class PlannerConfig:
     replan_dtau: float = 0.05
     method: str | None = None
     step: float | None = None
-    compensate_latency: bool = True
+    compensate_latency: bool = False
     blend_s: float = 0.05
     decode: bool = False
     open_loop: bool = False

@@ -123,7 +123,7 @@ def test_targets_are_served_linearly_between_subgoals():
 
 def test_step_replans_every_dtau_and_takes_effect_after_its_latency(monkeypatch):
     world = tiny_world()
-    planner = Planner(world, tiny_head(world), PlannerConfig(replan_dtau=0.05))
+    planner = Planner(world, tiny_head(world), PlannerConfig(replan_dtau=0.05, compensate_latency=True))
     planner.reset(observation(seed=5))
     assert planner.period_s == pytest.approx(0.125)
     real_plan = planner.plan
@@ -147,6 +147,12 @@ def test_step_replans_every_dtau_and_takes_effect_after_its_latency(monkeypatch)
     delay_ms["value"] = 200.0  # slower than the replanning period
     planner.step(observation(), 0.5)
     assert planner.missed_deadlines == 1
+    # by default the grid stays where the head was trained; the plan's absolute times carry the delay
+    plain = Planner(world, tiny_head(world), PlannerConfig(replan_dtau=0.05))
+    plain.reset(observation(seed=5))
+    plans = [plain.step(observation(seed=k), 0.125 * k) for k in range(3)]
+    np.testing.assert_allclose(plans[-1].taus, plain.idm.config.taus, rtol=1e-6)
+    np.testing.assert_allclose(plans[-1].times, plans[-1].time + plain.idm.config.taus * world.horizon_s, rtol=1e-9)
 
 
 def test_open_loop_reads_subgoals_off_one_trajectory():
