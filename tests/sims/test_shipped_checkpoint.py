@@ -1,8 +1,9 @@
-"""The shipped checkpoints in closed loop: success above behaviour cloning, within limits.
+"""The shipped checkpoints in closed loop: success within limits, robust to sensor noise.
 
-Measured over 50 seeds (1000-1049, see README), velocity-conditioned head: PickPlace
-planner 0.94 against behaviour cloning 0.36; Push planner 0.80 against 0.92. So the
-comparison with the baseline is asserted on PickPlace, where the planner wins it, and on
+Measured over 50 seeds (1000-1049, see README), velocity-conditioned head, the robust
+checkpoints (recoveries in the data, observation noise in training): PickPlace planner 1.00
+against behaviour cloning 1.00; Push planner 0.92 against 1.00. Behaviour cloning on the same
+data is now as strong, so on PickPlace the planner is asserted not to lose to it, and on
 Push the planner's own level is guarded instead of a comparison it loses.
 
 Each plan is charged a fixed compute time, the median measured on a quiet machine (4 ms on
@@ -27,15 +28,15 @@ def _clean(result):
 
 
 @pytest.mark.slow
-def test_shipped_pickplace_planner_beats_behaviour_cloning_on_the_same_seeds():
+def test_shipped_pickplace_planner_is_no_worse_than_behaviour_cloning_on_the_same_seeds():
     planner = run(
         "pickplace", "planner", episodes=8, seed=1000, mode="velocity", progress=False, charged_latency_s=PANDA
     )
     bc = run("pickplace", "bc", episodes=8, seed=1000, progress=False, charged_latency_s=PANDA)
     assert planner["obs"] == "state" and planner["mode"] == "velocity"
     successes = [[e["success"] for e in r["episodes_detail"]] for r in (planner, bc)]
-    assert planner["success_rate"] > bc["success_rate"], successes
-    assert planner["success_rate"] >= 0.75, successes
+    assert planner["success_rate"] >= bc["success_rate"], successes
+    assert planner["success_rate"] >= 0.875, successes
     _clean(planner)
     _clean(bc)
 
@@ -45,8 +46,28 @@ def test_shipped_pickplace_planner_beats_behaviour_cloning_on_the_same_seeds():
 def test_shipped_push_planner_succeeds_without_limit_violations_or_late_plans(mode):
     result = run("push", "planner", episodes=8, seed=1000, mode=mode, progress=False, charged_latency_s=PANDA)
     assert result["mode"] == mode
-    assert result["success_rate"] >= 0.5, [e["success"] for e in result["episodes_detail"]]
+    assert result["success_rate"] >= 0.75, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
+
+
+@pytest.mark.slow
+def test_shipped_push_planner_survives_sensor_noise():
+    """The robust Push checkpoint under the ``noise`` defaults (5 mrad on the joints, 3 mm on the
+    hand and the block): over 50 choice seeds 0.96, the checkpoint before it 0.00."""
+    import dataclasses
+
+    from sims.core.disturbances import SensorNoise
+    from sims.core.drivers import make_driver, shipped_checkpoint
+    from sims.core.loop import run_episode
+    from sims.panda.loop_env import PandaLoop
+
+    env = PandaLoop("push")
+    driver, _ = make_driver("planner", env, shipped_checkpoint("push"), "velocity")
+    driver.planner.config = dataclasses.replace(driver.planner.config, charged_latency_s=PANDA)
+    results = [run_episode(env, driver, seed, disturbance=SensorNoise()) for seed in range(1000, 1008)]
+    env.close()
+    assert sum(r.success for r in results) >= 6, [r.success for r in results]
+    assert all(r.limit_violations == 0 and r.faults == 0 and not r.diverged for r in results)
 
 
 @pytest.mark.slow
