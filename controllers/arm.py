@@ -27,8 +27,9 @@ class ArmState:
     bias: (n,) forces that the motors must cancel to hold q̈ = 0: Coriolis,
     centrifugal and gravity minus passive (damping, springs) [Nm];
     gripper: opening of the gripper [m]; gripper_vel: its rate [m/s];
-    external: (n,) joint torques the surroundings exert [Nm] (contacts, end stops), as a
-    joint-torque sensor estimates them, one control step old; None when unknown.
+    external: (n,) joint torques the surroundings exert [Nm] (contacts and end stops, one
+    control step old; forces applied to the bodies), as a joint-torque sensor estimates
+    them; None when unknown.
     """
 
     q: np.ndarray
@@ -157,12 +158,14 @@ class Arm:
             mass = self._mass[s, s].copy()
             b = data.qfrc_bias[s] - data.qfrc_passive[s]
             q, qd = data.qpos[self._qpos].copy(), data.qvel[s].copy()
-            external = data.qfrc_constraint[s].copy()
+            external = data.qfrc_constraint[s] + data.qfrc_applied[s]
         else:
             ix = np.ix_(self.dof_idx, self.dof_idx)
             mass, b = self._mass[ix], data.qfrc_bias[self.dof_idx] - data.qfrc_passive[self.dof_idx]
             q, qd = data.qpos[self.qpos_idx], data.qvel[self.dof_idx]
-            external = data.qfrc_constraint[self.dof_idx]
+            external = data.qfrc_constraint[self.dof_idx] + data.qfrc_applied[self.dof_idx]
+        if data.xfrc_applied.any():  # a force on a body (someone pushing the arm): in joint space too
+            external = external + self._applied_forces(data)
         g = gv = 0.0
         if self.gripper is not None:
             qpos, qvel = data.qpos, data.qvel
@@ -172,6 +175,15 @@ class Arm:
             for i in self._gripper_dofs:
                 gv += float(qvel[i])
         return ArmState(q=q, qd=qd, mass_matrix=mass, bias=b, gripper=g, gripper_vel=gv, external=external)
+
+    def _applied_forces(self, data: mujoco.MjData) -> np.ndarray:
+        """The joint torques (n,) of the Cartesian forces and torques applied to bodies
+        (``xfrc_applied``, at each body's centre of mass)."""
+        qfrc = np.zeros(self.model.nv)
+        for body in np.flatnonzero(np.any(data.xfrc_applied != 0.0, axis=1)):
+            wrench = data.xfrc_applied[body]
+            mujoco.mj_applyFT(self.model, data, wrench[:3], wrench[3:], data.xipos[body], int(body), qfrc)
+        return qfrc[self.dof_idx]
 
     def check_state(self, state: ArmState) -> None:
         """Raise InputError unless ``state`` has this arm's shapes and finite values."""

@@ -322,3 +322,17 @@ def test_a_contact_does_not_push_a_joint_past_its_range(scene, guards, holds):
         assert clearance >= TrackerConfig().position_margin / 2, f"the wrist came within {clearance:.4f} rad"
     else:
         assert clearance < 0.005, "the scenario no longer pushes the wrist to its range"
+
+
+def test_the_external_torques_include_a_force_pushing_on_a_link(panda):
+    """A 20 N push on the hand's centre of mass reads as Jᵀ F on the joints, as a joint-torque
+    sensor would see it, so the guard near a range sees a shove as it sees a contact."""
+    model, data, arm = panda
+    hand = model.body("hand").id
+    quiet = arm.read_state(data).external.copy()
+    data.xfrc_applied[hand, :3] = [20.0, 0.0, 0.0]
+    pushed = arm.read_state(data).external
+    jac = np.zeros((3, model.nv))
+    mujoco.mj_jacBodyCom(model, data, jac, None, hand)
+    np.testing.assert_allclose(pushed - quiet, (jac.T @ np.array([20.0, 0.0, 0.0]))[arm.dof_idx], atol=1e-9)
+    data.xfrc_applied[hand] = 0.0
