@@ -38,13 +38,12 @@ def bench_robust(
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
     task = registry.check_task(task)
-    make_disturbances(disturbances, scale)  # bad names or scale: said before any loading
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
     obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
     if disturbances is None and obs_kind == "pixels":
         disturbances = ",".join((*DEFAULT_SET, *PIXEL_SET))
-    chosen = make_disturbances(disturbances, scale)
+    chosen = make_disturbances(disturbances, scale)  # bad names or scale: said before any model loads
     env = registry.make_env(task, image_size=64 if obs_kind == "pixels" else 0)
     out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
                            "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
