@@ -30,18 +30,18 @@ from torch import nn
 from tqdm import tqdm
 
 from odeplan import checkpoint
-from odeplan.backbones.state import STD_FLOOR, StateBackbone
+from odeplan.backbones.state import STD_FLOOR, StateBackbone, state_episodes
 from odeplan.data import IMAGE_KEY
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler
-from odeplan.ptflow.loss import objective_loss
+from odeplan.ptflow.loss import encoder_gradient_shares, objective_loss
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """steps; batch_episodes × windows samples per step; lr, weight_decay of AdamW;
     warmup steps; velocity_decay_start (share of training); clip (gradient norm);
-    horizon_s [s] and tau_max of the targets; seed; log and checkpoint periods."""
+    horizon_s [s], tau_max and inside_share of the targets; seed; log and checkpoint periods."""
 
     steps: int = 20000
     batch_episodes: int = 16
@@ -53,6 +53,7 @@ class TrainConfig:
     clip: float = 1.0
     horizon_s: float = 2.5
     tau_max: float = 1.5  # covers 64 frames at 20 Hz (τ = 1.28): the horizon that is evaluated
+    inside_share: float = 0.0  # of samples whose anchor leaves room for the offset (TargetSampler)
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1000
@@ -86,7 +87,11 @@ class SizePreset:
         steps = steps or self.steps
         return TrainConfig(steps=steps, batch_episodes=self.batch_episodes, warmup=min(self.warmup, steps // 10), **kw)
 
-    def model_config(self, tokens: tuple[int, int], **kw: Any) -> ModelConfig:
+    def model_config(self, tokens: tuple[int, int], frame_tau: float | None = None, **kw: Any) -> ModelConfig:
+        """The networks of this preset; with the frames' length in τ, v_θ's τ embedding stops
+        at half their Nyquist limit (π / frame_tau)."""
+        if frame_tau is not None:
+            kw.setdefault("time_frequency_max", 0.5 * math.pi / frame_tau)
         return ModelConfig(tokens=tokens, latent_dim=self.latent_dim, depth=self.depth,
                            velocity_hidden=self.velocity_hidden, **kw)  # fmt: skip
 
@@ -109,7 +114,8 @@ def sampler_for(
     """The target sampler that ``config`` describes (horizon, τ range, windows per episode),
     with ``noise`` (token units) on the observation each sample starts from."""
     c = config
-    return TargetSampler(episodes, timestamps, c.horizon_s, tau_max=c.tau_max, windows=c.windows, input_noise=noise)
+    return TargetSampler(episodes, timestamps, c.horizon_s, tau_max=c.tau_max, windows=c.windows, input_noise=noise,
+                         inside_share=c.inside_share)  # fmt: skip
 
 
 def schedules(config: TrainConfig) -> tuple[Any, Any]:
@@ -239,10 +245,11 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         lr_world, lr_velocity = self.set_lr()
-        objective, ahead = self.loss_config.objective, self.loss_config.ahead
-        ahead = 0 if objective == "first_order" else (1 if objective == "discrete" else ahead)
-        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead)
+        ahead, drawn = self.loss_config.frames_ahead()
+        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead, draw_ahead=drawn)
         loss, terms = self.loss_module(batch)
+        if (self.step + 1) % self.config.log_every == 0 and self.world_size == 1:  # how the terms share f_dyn
+            terms.update(encoder_gradient_shares(self.model, batch, self.loss_config))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), self.config.clip))
@@ -260,6 +267,8 @@ class Trainer:
             "velocity",
             "zdot_over_zvar",
             "grad_norm",
+            "grad_rec_encoder",
+            "grad_velocity_encoder",
             "lr_world",
             "lr_velocity",
             "seconds",
@@ -268,8 +277,11 @@ class Trainer:
             self.out.mkdir(parents=True, exist_ok=True)
             _truncate_log(log_path, self.step)  # rows logged after the checkpoint by a killed run
             new = not log_path.exists()
+            if not new:  # a log from an older version keeps its own columns
+                with log_path.open(newline="") as f:
+                    fields = next(csv.reader(f), fields)
             log_file = log_path.open("a", newline="")
-            log = csv.DictWriter(log_file, fieldnames=fields)
+            log = csv.DictWriter(log_file, fieldnames=fields, extrasaction="ignore")
             if new:
                 log.writeheader()
         start = time.perf_counter()
@@ -320,25 +332,6 @@ def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
     return json.loads(json.dumps(rng.bit_generator.state, default=int))
 
 
-def state_episodes(
-    path: str | Path, keys: tuple[str, ...] | None = None, std_floor: float = STD_FLOOR,
-    obs_noise: dict[str, float] | None = None,
-) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray], np.ndarray | None]:  # fmt: skip
-    """The state backbone fitted on an episode file (std floored at ``std_floor``), its
-    episodes as tokens (T, 1, C), their timestamps, and ``obs_noise`` (std per key, in its
-    units) as token noise (C,) (None without)."""
-    from odeplan.backbones.state import DEFAULT_KEYS
-    from odeplan.data import EpisodeReader
-
-    episodes = list(EpisodeReader(path).episodes())
-    if not episodes:
-        raise UsageError(f"{path} holds no episodes")
-    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS, std_floor)
-    tokens = [backbone.encode(e.obs).numpy() for e in episodes]
-    noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
-    return backbone, tokens, [e.timestamps for e in episodes], noise
-
-
 def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
@@ -375,12 +368,13 @@ def train_world_model(
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
     config = preset.train_config(steps, seed=seed, lr=lr)
+    sampler = sampler_for(config, train_eps, train_ts, noise)
     trainer = Trainer(
-        preset.model_config(backbone.tokens),
+        preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0]),
         LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity),
         config,
         backbone,
-        sampler_for(config, train_eps, train_ts, noise),
+        sampler,
         Path(out),
     )
     if resume:

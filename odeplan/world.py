@@ -20,6 +20,7 @@ from odeplan.backbones.state import StateBackbone
 from odeplan.data import IMAGE_KEY
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import ModelConfig, PTFlow
+from odeplan.ptflow.loss import STEP_OBJECTIVES, next_latent
 from odeplan.solvers import Field, integrate
 
 
@@ -33,7 +34,8 @@ def _signed(field: Field, sign: float) -> Field:
 @dataclass
 class ODEWorld:
     """model, backbone; horizon_s [s] (τ = t / horizon_s); the ODE method and step;
-    objective: 'discrete' models step frame by frame (``frame_tau`` long) instead;
+    objective: the discrete ones ('discrete', 'discrete_residual') step frame by frame
+    (``frame_tau`` long) instead;
     image_key: the observation key of the camera frames an image backbone reads."""
 
     model: PTFlow
@@ -69,6 +71,11 @@ class ODEWorld:
         image_key = str(config["backbone"].get("image_key", IMAGE_KEY))
         return ODEWorld(model, backbone, horizon, method, step, objective, frame_tau, image_key)
 
+    @property
+    def stepwise(self) -> bool:
+        """A discrete next-frame predictor rather than a velocity field."""
+        return self.objective in STEP_OBJECTIVES
+
     def tokens(self, observation: Mapping[str, np.ndarray]) -> torch.Tensor:
         """Feature tokens (B, N, C) of observations with a leading batch (or time) axis, or of
         a single observation (B = 1)."""
@@ -93,7 +100,7 @@ class ODEWorld:
         with torch.inference_mode():
             z_0 = self.model.encode(s_0, s_0)
             c = self.model.encode_goal(goal, s_0)
-            if self.objective == "discrete":
+            if self.stepwise:
                 return self._discrete(z_0, c, taus)
             dense = self.method in ("euler", "midpoint", "rk4")
             z = integrate(self.model.field(z_0, c), z_0.flatten(1), taus, self.method, self.step, dense=dense)
@@ -104,11 +111,10 @@ class ODEWorld:
         frames = torch.round((taus - taus[0]) / self.frame_tau).long()
         if (frames < 0).any():
             raise UsageError("the discrete predictor cannot predict backward in time")
-        zero = torch.zeros(z_0.shape[0])
         z, out, k = z_0, [], 0
         for f in frames.tolist():
             while k < f:
-                z = z + self.model.velocity(z, zero, z_0, c)
+                z = next_latent(self.model, z, z_0, c, self.objective)
                 k += 1
             out.append(z)
         return torch.stack(out)
@@ -119,7 +125,7 @@ class ODEWorld:
         """Receding-horizon rollout: every ``dtau`` re-anchor at the newest (decoded) state, as in
         closed-loop planning; ``backward`` integrates −v. Returns the states after each step
         (steps, B, N, C)."""
-        if self.objective == "discrete" and backward:
+        if self.stepwise and backward:
             raise UsageError("the discrete predictor cannot predict backward in time")
         sign = -1.0 if backward else 1.0
         s, out = s_0, []
@@ -127,7 +133,7 @@ class ODEWorld:
             for _ in range(steps):
                 z_0 = self.model.encode(s, s)
                 c = self.model.encode_goal(goal, s)
-                if self.objective == "discrete":
+                if self.stepwise:
                     z = self._discrete(z_0, c, torch.tensor([0.0, dtau]))[-1]
                 else:
                     field = _signed(self.model.field(z_0, c), sign)

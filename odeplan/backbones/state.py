@@ -11,6 +11,7 @@ input of many standard deviations that the model never saw.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,14 +25,29 @@ STD_FLOOR = 1e-3  # [m or rad]: the default floor of the fitted std
 class StateBackbone:
     """Concatenates observation keys and normalises them; tokens (B, 1, C)."""
 
-    def __init__(self, keys: Sequence[str], mean: np.ndarray, std: np.ndarray) -> None:
+    def __init__(
+        self, keys: Sequence[str], mean: np.ndarray, std: np.ndarray, sizes: Sequence[int] | None = None
+    ) -> None:
         self.keys = tuple(keys)
+        self.sizes = tuple(int(n) for n in sizes) if sizes is not None else None
         self.mean = np.asarray(mean, dtype=np.float32)
         self.std = np.asarray(std, dtype=np.float32)
         if self.mean.shape != self.std.shape or self.mean.ndim != 1:
             raise UsageError(f"mean and std must be matching vectors, got {self.mean.shape} and {self.std.shape}")
         if np.any(self.std <= 0):
             raise UsageError("std must be positive")
+        if self.sizes is not None and (len(self.sizes) != len(self.keys) or sum(self.sizes) != self.mean.shape[0]):
+            raise UsageError(
+                f"sizes {self.sizes} must give one width per key of {self.keys}, {self.mean.shape[0]} in all"
+            )
+
+    def groups(self) -> dict[str, slice]:
+        """The token dimensions of each observation key (empty when the widths are unknown:
+        a backbone saved before they were recorded)."""
+        if self.sizes is None:
+            return {}
+        ends = np.cumsum(self.sizes)
+        return {k: slice(int(e - n), int(e)) for k, n, e in zip(self.keys, self.sizes, ends, strict=True)}
 
     @property
     def tokens(self) -> tuple[int, int]:
@@ -47,7 +63,11 @@ class StateBackbone:
         if not (np.isfinite(std_floor) and std_floor > 0):
             raise UsageError(f"std_floor must be positive (in the observation's units), got {std_floor}")
         flat = np.concatenate([StateBackbone._concat(obs, keys) for obs in observations], axis=0)
-        return StateBackbone(keys, flat.mean(axis=0), np.maximum(flat.std(axis=0), std_floor))
+        first = observations[0]
+        sizes: list[int] | None = [int(np.prod(np.asarray(first[k]).shape[1:])) for k in keys]  # width per frame
+        if sum(sizes or []) != flat.shape[-1]:
+            sizes = None
+        return StateBackbone(keys, flat.mean(axis=0), np.maximum(flat.std(axis=0), std_floor), sizes)
 
     def token_noise(self, obs: Mapping[str, np.ndarray], noise: Mapping[str, float]) -> np.ndarray:
         """Per-dimension std (C,) in token units of Gaussian noise of ``noise[key]`` (its own
@@ -80,8 +100,30 @@ class StateBackbone:
         return tokens.squeeze(-2).detach().cpu().numpy() * self.std + self.mean
 
     def state_dict(self) -> dict[str, object]:
-        return {"keys": list(self.keys), "mean": self.mean.tolist(), "std": self.std.tolist()}
+        out: dict[str, object] = {"keys": list(self.keys), "mean": self.mean.tolist(), "std": self.std.tolist()}
+        if self.sizes is not None:
+            out["sizes"] = list(self.sizes)
+        return out
 
     @staticmethod
     def from_state_dict(d: Mapping[str, object]) -> StateBackbone:
-        return StateBackbone(d["keys"], np.asarray(d["mean"]), np.asarray(d["std"]))  # type: ignore[arg-type]
+        sizes = d.get("sizes")
+        return StateBackbone(d["keys"], np.asarray(d["mean"]), np.asarray(d["std"]), sizes)  # type: ignore[arg-type]
+
+
+def state_episodes(
+    path: str | Path, keys: tuple[str, ...] | None = None, std_floor: float = STD_FLOOR,
+    obs_noise: Mapping[str, float] | None = None,
+) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray], np.ndarray | None]:  # fmt: skip
+    """The state backbone fitted on an episode file (std floored at ``std_floor``), its
+    episodes as tokens (T, 1, C), their timestamps, and ``obs_noise`` (std per key, in its
+    units) as token noise (C,) (None without)."""
+    from odeplan.data import EpisodeReader
+
+    episodes = list(EpisodeReader(path).episodes())
+    if not episodes:
+        raise UsageError(f"{path} holds no episodes")
+    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS, std_floor)
+    tokens = [backbone.encode(e.obs).numpy() for e in episodes]
+    noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
+    return backbone, tokens, [e.timestamps for e in episodes], noise

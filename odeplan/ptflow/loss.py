@@ -9,7 +9,7 @@ The goal condition c is the goal's tokens encoded like a state, f_dyn(s_goal; s_
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -19,18 +19,28 @@ from odeplan.ptflow.model import PTFlow
 from odeplan.ptflow.targets import Sample
 from odeplan.solvers import TABLEAUS, Tableau
 
+Parts = dict[str, torch.Tensor]
+
 JVP_MODES = ("autograd", "finite_difference")
-OBJECTIVES = ("first_order", "consistency", "discrete")
+OBJECTIVES = ("first_order", "consistency", "consistency_latent", "discrete", "discrete_residual")
+STEP_OBJECTIVES = ("discrete", "discrete_residual")  # frame-by-frame predictors, not fields
 
 
 @dataclass(frozen=True)
 class LossConfig:
     """rec_weight λ_rec, velocity_weight λ_v; stop_gradient on the velocity target;
     jvp: 'autograd' or 'finite_difference'; fd_step: the finite-difference step, in the
-    units of the normalised features, along ṡ. objective: 'first_order' (PT-Flow),
-    'consistency' (the paper's ablation: integrate v over ``ahead`` frames and match the
-    encoding of the state there) or 'discrete' (the JEPA-style next-step predictor
-    z_{t+1} = z_t + v(z_t, 0; z_0, c), matched to the encoding of the next frame).
+    units of the normalised features, along ṡ.
+
+    objective, the training signal of the dynamics:
+    - 'first_order': PT-Flow, v_θ matched to ż;
+    - 'consistency': the paper's ablation, in place of both L_rec and L_v:
+      ‖g_dyn(z_t + ∫ v_θ over k frames; s_0) − s_{t+k}‖², k drawn from 1…``ahead``;
+    - 'consistency_latent': L_rec plus the integrated latent matched to sg(f_dyn(s_{t+ahead}; s_0));
+    - 'discrete': the paper's next-step predictor z_{t+1} = p_θ(z_t; c) (v_θ's network fed
+      z_t and c, its z_0 input zero), matched to sg(f_dyn(s_{t+1})), plus L_rec;
+    - 'discrete_residual': a stronger one, z_{t+1} = z_t + p_θ(z_t; z_0, c), conditioned on z_0.
+
     normalise_velocity: divide the first-order velocity loss by the batch's mean square
     target sg(E‖ż‖²), so it measures the unexplained share of the target however large
     f_dyn's Jacobian grows (the scale pitfall); off by default, as in the paper."""
@@ -41,7 +51,7 @@ class LossConfig:
     jvp: str = "autograd"
     fd_step: float = 1e-3
     objective: str = "first_order"
-    ahead: int = 4  # frames, for the consistency and discrete objectives (discrete uses 1)
+    ahead: int = 4  # frames, for the consistency objectives (the discrete ones use 1)
     normalise_velocity: bool = False
 
     def __post_init__(self) -> None:
@@ -53,6 +63,26 @@ class LossConfig:
             raise UsageError(f"jvp must be one of {list(JVP_MODES)}, got {self.jvp!r}")
         if self.rec_weight < 0 or self.velocity_weight < 0 or self.fd_step <= 0:
             raise UsageError("loss weights must be ≥ 0 and fd_step > 0")
+
+    def frames_ahead(self) -> tuple[int, bool]:
+        """(frames, drawn): how far ahead the sampler must look (0: not at all), and whether
+        each sample draws its own number of frames from 1…frames."""
+        if self.objective == "first_order":
+            return 0, False
+        if self.objective in STEP_OBJECTIVES:
+            return 1, False
+        return self.ahead, self.objective == "consistency"
+
+
+def next_latent(model: PTFlow, z: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor, objective: str) -> torch.Tensor:
+    """One frame of a discrete predictor: p_θ(z; c) ('discrete') or z + p_θ(z; z_0, c)
+    ('discrete_residual')."""
+    zero_tau = torch.zeros(z.shape[0], device=z.device)
+    if objective == "discrete":
+        return model.velocity(z, zero_tau, torch.zeros_like(z_0), c)
+    if objective == "discrete_residual":
+        return z + model.velocity(z, zero_tau, z_0, c)
+    raise UsageError(f"next_latent is for the discrete objectives {list(STEP_OBJECTIVES)}, got {objective!r}")
 
 
 def latent_velocity(
@@ -70,8 +100,8 @@ def latent_velocity(
     return z_t, (plus - minus) / (2 * h)
 
 
-def ptflow_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """The loss and its terms: rec, velocity, and the scale ratio E‖ż‖² / Var(z)."""
+def first_order_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[Parts, dict[str, float]]:
+    """PT-Flow's two terms (rec, velocity), unweighted, and the scale ratio E‖ż‖² / Var(z)."""
     for name in ("s_0", "s_t", "s_dot", "goal"):
         model.check_tokens(getattr(batch, name), name)
     z_t, z_dot = latent_velocity(model, batch.s_t, batch.s_dot, batch.s_0, config)
@@ -82,15 +112,14 @@ def ptflow_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch
     vel = F.mse_loss(model.velocity(z_t, batch.tau, z_0, c), target)
     if config.normalise_velocity:
         vel = vel / z_dot.detach().pow(2).mean().clamp_min(1e-8)
-    loss = config.rec_weight * rec + config.velocity_weight * vel
     with torch.no_grad():
         ratio = float(z_dot.pow(2).mean() / z_t.var().clamp_min(1e-12))
-    terms = {"loss": float(loss.detach()), "rec": float(rec.detach()), "velocity": float(vel.detach())}
-    return loss, {**terms, "zdot_over_zvar": ratio}
+    return {"rec": rec, "velocity": vel}, {"zdot_over_zvar": ratio}
 
 
-def latent_matching_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """The consistency and discrete baselines: reconstruction plus ‖ẑ_ahead − sg(f_dyn(s_ahead; s_0))‖²."""
+def matching_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[Parts, dict[str, float]]:
+    """The baselines' terms. 'velocity' holds the dynamics term: the decoded consistency error
+    ('consistency', whose reconstruction is then only watched, not trained) or the latent match."""
     if batch.s_ahead is None or batch.tau_ahead is None:
         raise UsageError(f"the {config.objective!r} objective needs samples drawn with ahead > 0")
     for name in ("s_0", "s_t", "goal", "s_ahead"):
@@ -98,21 +127,67 @@ def latent_matching_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tu
     z_t = model.encode(batch.s_t, batch.s_0)
     z_0 = model.encode(batch.s_0, batch.s_0)
     c = model.encode_goal(batch.goal, batch.s_0)
-    target = model.encode(batch.s_ahead, batch.s_0)
-    target = target.detach() if config.stop_gradient else target
-    if config.objective == "discrete":
-        predicted = z_t + model.velocity(z_t, torch.zeros_like(batch.tau), z_0, c)
+    if config.objective in STEP_OBJECTIVES:
+        predicted = next_latent(model, z_t, z_0, c, config.objective)
     else:  # one RK4 step over the interval, with gradients
         h = (batch.tau_ahead - batch.tau).view(-1, 1)
         field = model.field(z_0, c)
         predicted = _rk4_batched(field, z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
     rec = F.mse_loss(model.decode(z_t, batch.s_0), batch.s_t)
-    match = F.mse_loss(predicted, target)
-    loss = config.rec_weight * rec + config.velocity_weight * match
+    if config.objective == "consistency":
+        dynamics = F.mse_loss(model.decode(predicted, batch.s_0), batch.s_ahead)
+        target = model.encode(batch.s_ahead, batch.s_0).detach()
+        parts, watched = {"velocity": dynamics}, {"rec": float(rec.detach())}
+    else:
+        target = model.encode(batch.s_ahead, batch.s_0)
+        target = target.detach() if config.stop_gradient else target
+        parts, watched = {"rec": rec, "velocity": F.mse_loss(predicted, target)}, {}
     with torch.no_grad():
         ratio = float((target - z_t).pow(2).mean() / z_t.var().clamp_min(1e-12))
-    terms = {"loss": float(loss.detach()), "rec": float(rec.detach()), "velocity": float(match.detach())}
-    return loss, {**terms, "zdot_over_zvar": ratio}
+    return parts, {**watched, "zdot_over_zvar": ratio}
+
+
+def objective_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[Parts, dict[str, float]]:
+    """The unweighted terms of the configured objective and what is watched besides."""
+    if config.objective == "first_order":
+        return first_order_parts(model, batch, config)
+    return matching_parts(model, batch, config)
+
+
+def weighted(parts: Parts, config: LossConfig) -> torch.Tensor:
+    """λ_rec · rec + λ_v · velocity (the paper's consistency objective has no rec term)."""
+    loss = config.velocity_weight * parts["velocity"]
+    return loss + config.rec_weight * parts["rec"] if "rec" in parts else loss
+
+
+def objective_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of the configured objective and its terms as numbers (loss, rec, velocity, ...)."""
+    parts, watched = objective_parts(model, batch, config)
+    loss = weighted(parts, config)
+    terms = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
+    return loss, {**terms, **watched}
+
+
+def ptflow_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """The PT-Flow loss and its terms: rec, velocity, and the scale ratio E‖ż‖² / Var(z)."""
+    return objective_loss(model, batch, replace(config, objective="first_order"))
+
+
+def encoder_gradient_shares(model: PTFlow, batch: Sample, config: LossConfig) -> dict[str, float]:
+    """The gradient norm each weighted term sends into the shared dynamics encoder f_dyn
+    (``grad_rec_encoder``, ``grad_velocity_encoder``): how the two terms divide its training."""
+    parts, _ = objective_parts(model, batch, config)
+    params = [p for p in model.encoder.parameters() if p.requires_grad]
+    out = {}
+    for name, weight in (("rec", config.rec_weight), ("velocity", config.velocity_weight)):
+        term = parts.get(name)
+        if term is None or not term.requires_grad or weight == 0:
+            out[f"grad_{name}_encoder"] = 0.0
+            continue
+        grads = torch.autograd.grad(weight * term, params, retain_graph=True, allow_unused=True)
+        out[f"grad_{name}_encoder"] = float(torch.sqrt(sum((g.pow(2).sum() for g in grads if g is not None),
+                                                           torch.zeros(()))))  # fmt: skip
+    return out
 
 
 def _rk4_batched(
@@ -134,10 +209,3 @@ def _rk4_batched(
     for bi, k in zip(tableau.b, ks, strict=True):
         out = out + h * bi * k
     return out
-
-
-def objective_loss(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """The loss of the configured objective."""
-    if config.objective == "first_order":
-        return ptflow_loss(model, batch, config)
-    return latent_matching_loss(model, batch, config)

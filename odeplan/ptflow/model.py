@@ -7,11 +7,15 @@ goal condition c (B, K, D) (the goal encoded like a state); τ (B,) normalised t
   (projected to D, with a learned embedding saying which frame each token is from
   and where in the frame it sits); the result is normalised by a LayerNorm without
   affine parameters, so z has zero mean and unit variance over D whatever f_dyn's
-  weights do. That bounds the scale of z, and with it the first-order target ż.
+  weights do. That bounds z, not its rate: ż can still grow with f_dyn's Jacobian, so
+  training logs E‖ż‖² / Var(z) (``zdot_over_zvar``) rather than assume it bounded.
 - ``g_dyn(z; s_0)``: the tokens of s_0 are the queries and attend to z; a head maps them
   to a change of the features, added to s_0 (static content passes straight through).
 - ``v_θ(z_t, τ; z_0, c)``: a 3-layer MLP over the concatenation [z_t, z_0, c] with τ
-  entering every hidden layer by FiLM (a scale and a shift computed from τ).
+  entering every hidden layer by FiLM (a scale and a shift computed from a sinusoidal
+  embedding of τ). The embedding's frequencies stop at ``time_frequency_max``, kept below
+  the Nyquist limit π / (frame length in τ) of the training frames: above it, supervision
+  on the frame grid cannot constrain v between frames.
 
 Attention is written with plain tensor operations so that ``torch.func.jvp`` and
 double backward go through it.
@@ -33,7 +37,9 @@ from odeplan.exceptions import UsageError
 class ModelConfig:
     """tokens (N, C) of the features; latent_tokens K and latent_dim D of z; heads and
     depth of the attention blocks; velocity_hidden of v_θ; decoupled: condition f_dyn and
-    g_dyn on s_0 (False is the paper's ablation: f_dyn(s_t), g_dyn(z))."""
+    g_dyn on s_0 (False is the paper's ablation: f_dyn(s_t), g_dyn(z)); time_frequency_max
+    [rad per unit τ]: the top frequency of v_θ's τ embedding (the lowest is π); the default
+    is half the Nyquist limit of 20 Hz frames over a 2.5 s horizon (τ-frames of 0.02)."""
 
     tokens: tuple[int, int]
     latent_tokens: int = 1
@@ -42,9 +48,12 @@ class ModelConfig:
     depth: int = 2
     velocity_hidden: int = 256
     decoupled: bool = True
+    time_frequency_max: float = 25 * math.pi
 
     def __post_init__(self) -> None:
         n, c = self.tokens
+        if not self.time_frequency_max > math.pi:
+            raise UsageError(f"time_frequency_max must exceed π rad per unit τ, got {self.time_frequency_max}")
         if n < 1 or c < 1:
             raise UsageError(f"tokens must be (N ≥ 1, C ≥ 1), got {self.tokens}")
         for name in ("latent_tokens", "latent_dim", "heads", "depth", "velocity_hidden"):
@@ -131,9 +140,9 @@ class DynamicsDecoder(nn.Module):
 class FiLM(nn.Module):
     """x · (1 + γ(τ)) + β(τ) from a sinusoidal embedding of τ."""
 
-    def __init__(self, width: int, frequencies: int = 16) -> None:
+    def __init__(self, width: int, top: float, frequencies: int = 16) -> None:
         super().__init__()
-        self.register_buffer("freqs", torch.exp(torch.linspace(0.0, math.log(100.0), frequencies)) * math.pi)
+        self.register_buffer("freqs", torch.exp(torch.linspace(math.log(math.pi), math.log(top), frequencies)))
         last = nn.Linear(width, 2 * width)
         nn.init.zeros_(last.weight)  # starts as the identity: no modulation
         nn.init.zeros_(last.bias)
@@ -154,8 +163,9 @@ class VelocityField(nn.Module):
         flat = config.latent_tokens * config.latent_dim
         w = config.velocity_hidden
         self.shape = (config.latent_tokens, config.latent_dim)
-        self.fc1, self.film1 = nn.Linear(3 * flat, w), FiLM(w)
-        self.fc2, self.film2 = nn.Linear(w, w), FiLM(w)
+        top = config.time_frequency_max
+        self.fc1, self.film1 = nn.Linear(3 * flat, w), FiLM(w, top)
+        self.fc2, self.film2 = nn.Linear(w, w), FiLM(w, top)
         self.fc3 = nn.Linear(w, flat)
         self.act = nn.SiLU()
 

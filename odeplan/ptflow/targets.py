@@ -9,6 +9,10 @@
   placed correctly in time.
 - Past the last frame the state is held at the last frame and the target velocity is
   zero: the system is stationary once the goal is reached.
+- ``inside_share``: by default the offset is uniform over [0, tau_max] from an anchor
+  anywhere, so a long tau_max puts many targets past the end, on the stationary state.
+  With a share p, that share of the samples instead draws the offset first and the
+  anchor so that the target lies inside the episode; every horizon stays covered.
 - ``input_noise`` (per token dimension) perturbs s_0 alone, the observation a plan starts
   from, so the model learns to plan from noisy sensors toward the clean path.
 """
@@ -56,8 +60,9 @@ class TargetSampler:
     """Draws PT-Flow samples from episodes of feature tokens (each (T, N, C), float32).
 
     Per episode and batch it draws ``windows`` anchors s_0 uniformly over the frames and
-    offsets uniformly over [0, tau_max] of normalised time; the goal is the episode's last
-    frame (its condition c, reached at the end)."""
+    offsets uniformly over [0, tau_max] of normalised time (``inside_share`` of them placed
+    inside the episode); the goal is the episode's last frame (its condition c, reached at
+    the end)."""
 
     def __init__(
         self,
@@ -67,6 +72,7 @@ class TargetSampler:
         tau_max: float = 1.0,
         windows: int = 4,
         input_noise: np.ndarray | None = None,
+        inside_share: float = 0.0,
     ) -> None:
         if not episodes:
             raise UsageError("no episodes to sample from")
@@ -85,7 +91,9 @@ class TargetSampler:
                 raise UsageError(f"timestamps {ts.shape} do not match an episode of {e.shape[0]} frames")
             self.taus.append((ts - ts[0]) / horizon_s)
             self.frame_tau.append(float(np.median(np.diff(ts))) / horizon_s if len(ts) > 1 else 1.0)
-        self.horizon_s, self.tau_max, self.windows = horizon_s, tau_max, windows
+        if not 0.0 <= inside_share <= 1.0:
+            raise UsageError(f"inside_share must be in [0, 1], got {inside_share}")
+        self.horizon_s, self.tau_max, self.windows, self.inside_share = horizon_s, tau_max, windows, inside_share
         self.input_noise = None
         if input_noise is not None and np.any(input_noise):
             sigma = np.asarray(input_noise, dtype=np.float32)
@@ -93,15 +101,19 @@ class TargetSampler:
                 raise UsageError(f"input_noise must be {self.episodes[0].shape[-1]} stds >= 0, got {sigma}")
             self.input_noise = sigma
 
-    def sample(self, rng: np.random.Generator, episodes: int, ahead: int = 0) -> Sample:
+    def sample(self, rng: np.random.Generator, episodes: int, ahead: int = 0, draw_ahead: bool = False) -> Sample:
         """``episodes`` episodes drawn with replacement, ``windows`` samples each; with
-        ``ahead`` > 0 also the state that many frames after s_t."""
+        ``ahead`` > 0 also the state that many frames after s_t (``draw_ahead``: a number of
+        frames drawn per sample from 1…ahead)."""
         s0, st, sd, goal, tau, sa, ta = [], [], [], [], [], [], []
         for e in rng.integers(0, len(self.episodes), episodes):
             states, taus, dtau = self.episodes[e], self.taus[e], self.frame_tau[e]
             t = states.shape[0]
             i0 = rng.integers(0, t, self.windows)
             k = rng.integers(0, max(1, round(self.tau_max / dtau)) + 1, self.windows)  # offset [frames]
+            if self.inside_share > 0:  # these anchors leave room for their offset
+                inside = (rng.random(self.windows) < self.inside_share) & (k <= t - 1)
+                i0[inside] = (rng.random(int(inside.sum())) * (t - k[inside])).astype(np.int64)
             i = i0 + k
             held = np.minimum(i, t - 1)  # past the last frame the state is held there
             s0.append(states[i0])
@@ -110,7 +122,7 @@ class TargetSampler:
             goal.append(np.repeat(states[-1:], self.windows, axis=0))
             tau.append(taus[held] - taus[i0] + (i - held) * dtau)
             if ahead:
-                j = i + ahead
+                j = i + (rng.integers(1, ahead + 1, self.windows) if draw_ahead else ahead)
                 held_j = np.minimum(j, t - 1)
                 sa.append(states[held_j])
                 ta.append(taus[held_j] - taus[i0] + (j - held_j) * dtau)

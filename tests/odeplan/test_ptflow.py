@@ -145,3 +145,95 @@ def test_bad_inputs_raise_typed_errors():
         LossConfig(jvp="reverse")
     with pytest.raises(UsageError, match="divisible by heads"):
         ModelConfig(tokens=(1, 4), latent_dim=10, heads=4)
+
+
+def test_inside_share_keeps_targets_inside_their_episode_and_every_horizon_covered():
+    states = np.zeros((80, 1, 1), dtype=np.float32)
+    states[:, 0, 0] = np.arange(80)
+    stamps = [np.arange(80) * 0.05]
+    frames = {}
+    for share in (0.0, 1.0):
+        sampler = TargetSampler([states], stamps, horizon_s=2.5, tau_max=1.5, windows=2000, inside_share=share)
+        batch = sampler.sample(np.random.default_rng(0), 1)
+        frames[share] = (batch.s_0[:, 0, 0] + (batch.tau / 0.02).round()).numpy()  # the target's frame
+        assert (batch.tau / 0.02).round().max() == 75  # offsets still reach τ_max = 1.5 (75 frames)
+    assert np.mean(frames[0.0] > 79) > 0.3  # the uniform default: many targets on the held last frame
+    assert np.all(frames[1.0] <= 79)
+    with pytest.raises(UsageError, match="inside_share"):
+        TargetSampler([states], stamps, inside_share=1.5)
+
+
+def test_drawn_look_ahead_spans_one_to_ahead_frames():
+    states = np.zeros((200, 1, 1), dtype=np.float32)
+    states[:, 0, 0] = np.arange(200)
+    sampler = TargetSampler([states], [np.arange(200) * 0.05], horizon_s=2.5, tau_max=0.5, windows=500)
+    fixed = sampler.sample(np.random.default_rng(0), 1, ahead=4)
+    drawn = sampler.sample(np.random.default_rng(0), 1, ahead=4, draw_ahead=True)
+    inside, kept = drawn.s_ahead[:, 0, 0] < 199, fixed.s_ahead[:, 0, 0] < 199  # not held at the last frame
+    assert set((fixed.s_ahead - fixed.s_t)[kept, 0, 0].tolist()) == {4.0}
+    assert set((drawn.s_ahead - drawn.s_t)[inside, 0, 0].tolist()) == {1.0, 2.0, 3.0, 4.0}
+    assert LossConfig(objective="consistency").frames_ahead() == (4, True)
+    assert LossConfig(objective="consistency_latent").frames_ahead() == (4, False)
+    assert LossConfig(objective="discrete").frames_ahead() == (1, False)
+
+
+def ahead_batch(model: PTFlow, b: int = 4) -> Sample:
+    base = batch_for(model, b)
+    return Sample(base.s_0, base.s_t, base.s_dot, base.goal, base.tau, torch.randn_like(base.s_t), base.tau + 0.04)
+
+
+def test_the_papers_consistency_loss_trains_only_the_decoded_prediction():
+    """L = ‖g_dyn(z_t + ∫v; s_0) − s_{t+k}‖², in place of both L_rec and L_v: its value is that
+    error and nothing else (the reconstruction is watched, not trained)."""
+    from odeplan.ptflow.loss import TABLEAUS, _rk4_batched, objective_loss, objective_parts
+
+    model = small_model()
+    batch = ahead_batch(model)
+    loss, terms = objective_loss(model, batch, LossConfig(objective="consistency"))
+    with torch.no_grad():
+        z_t, z_0 = model.encode(batch.s_t, batch.s_0), model.encode(batch.s_0, batch.s_0)
+        c = model.encode_goal(batch.goal, batch.s_0)
+        h = (batch.tau_ahead - batch.tau).view(-1, 1)
+        z = _rk4_batched(model.field(z_0, c), z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
+        expected = torch.nn.functional.mse_loss(model.decode(z, batch.s_0), batch.s_ahead)
+    assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-5)
+    assert set(objective_parts(model, batch, LossConfig(objective="consistency"))[0]) == {"velocity"}
+    assert terms["rec"] > 0 and terms["velocity"] == pytest.approx(float(expected), rel=1e-5)  # rec: watched only
+
+
+def test_the_papers_next_step_predictor_ignores_z0_and_the_residual_one_uses_it():
+    from odeplan.ptflow.loss import next_latent
+
+    model = small_model()
+    z, c = torch.randn(3, 1, 16), torch.randn(3, 1, 16)
+    z0a, z0b = torch.randn(3, 1, 16), torch.randn(3, 1, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(next_latent(model, z, z0a, c, "discrete"), next_latent(model, z, z0b, c, "discrete"))
+        residual = next_latent(model, z, z0a, c, "discrete_residual")
+        assert not torch.allclose(residual, next_latent(model, z, z0b, c, "discrete_residual"))
+        torch.testing.assert_close(residual - z, model.velocity(z, torch.zeros(3), z0a, c))
+    with pytest.raises(UsageError, match="discrete objectives"):
+        next_latent(model, z, z0a, c, "first_order")
+
+
+def test_time_embedding_stays_below_the_frames_nyquist_limit():
+    from odeplan.train import size_preset
+
+    for frame_tau in (0.02, 0.06):  # 20 Hz frames, and every third of them, over 2.5 s
+        config = size_preset("ci").model_config((1, 4), frame_tau=frame_tau)
+        top = float(PTFlow(config).velocity.film1.freqs.max())
+        assert top == pytest.approx(0.5 * np.pi / frame_tau, rel=1e-5) and top < np.pi / frame_tau
+    with pytest.raises(UsageError, match="time_frequency_max"):
+        ModelConfig(tokens=(1, 4), time_frequency_max=1.0)
+
+
+def test_encoder_gradient_shares_measure_each_term():
+    from odeplan.ptflow.loss import encoder_gradient_shares
+
+    model = small_model()
+    batch = batch_for(model)
+    shares = encoder_gradient_shares(model, batch, LossConfig())
+    assert shares["grad_rec_encoder"] > 0 and shares["grad_velocity_encoder"] > 0
+    half = encoder_gradient_shares(model, batch, LossConfig(velocity_weight=0.5))
+    assert half["grad_velocity_encoder"] == pytest.approx(0.5 * shares["grad_velocity_encoder"], rel=1e-4)
+    assert encoder_gradient_shares(model, batch, LossConfig(rec_weight=0.0))["grad_rec_encoder"] == 0.0
