@@ -1,8 +1,17 @@
 """Open-loop prediction error of a world model on held-out episodes, with baselines.
 
-In the normalised state space: from an anchor frame s_0, predict k frames ahead
-and compare with the recorded frame (held at the last frame past the end), beside
-copying s_0 and extrapolating linearly from the frame before the anchor.
+In the normalised state space (or the backbone's feature space): from an anchor frame
+s_0, predict k frames ahead and compare with the recorded frame, beside copying s_0,
+extrapolating linearly from the frame before the anchor, and copying the goal (the
+episode's last frame, which the model is given as its condition).
+
+A target past an episode's end would have to be the last frame held, which is the goal
+itself: a model that outputs its goal would score well there without predicting
+anything. So the main scores (``<name>_<k>``) use anchors drawn so that the k-th frame
+exists; ``<name>_<k>_all`` keep the held frames, as a second view, and
+``past_end_share_<k>`` says how many of those targets were the held goal. With named
+groups of state dimensions (``StateBackbone.groups``) every score is also given per
+group (``<name>_<k>/<group>``), so one group cannot hide another.
 """
 
 from __future__ import annotations
@@ -14,6 +23,14 @@ import torch
 
 from odeplan.world import ODEWorld
 
+BASELINES = ("copy", "linear", "goal")
+
+
+def _sq_error(guess: np.ndarray, truth: np.ndarray, dims: slice | None = None) -> list[float]:
+    """Per-sample mean squared error over tokens and features (a slice of the features)."""
+    diff = (guess - truth) ** 2
+    return (diff if dims is None else diff[..., dims]).mean(axis=(1, 2)).tolist()
+
 
 def prediction_errors(
     world: ODEWorld,
@@ -22,27 +39,48 @@ def prediction_errors(
     horizons: tuple[int, ...] = (16, 64),
     anchors_per_episode: int = 8,
     seed: int = 0,
+    groups: dict[str, slice] | None = None,
 ) -> dict[str, float]:
-    """Mean squared error (over features) at each horizon [frames] for the model
-    (``model_<k>``), copying the anchor (``copy_<k>``) and linear extrapolation
-    (``linear_<k>``); anchors are drawn uniformly over each episode's frames (from the second)."""
+    """Mean squared error at each horizon k [frames] of the model (``model_<k>``) and the
+    baselines (``copy_<k>``, ``linear_<k>``, ``goal_<k>``) on frames inside the episodes;
+    the same with held frames past the end (``..._all``); per group of dimensions; and the
+    number of scored targets (``samples_<k>``)."""
     rng = np.random.default_rng(seed)
     out: dict[str, list[float]] = {}
     kmax = max(horizons)
+
+    def score(tag: str, pred: np.ndarray, states: np.ndarray, anchors: np.ndarray, truth: np.ndarray) -> None:
+        k = int(tag.split("_")[0])
+        linear = states[anchors] + k * (states[anchors] - states[anchors - 1])
+        guesses = {"model": pred, "copy": states[anchors], "linear": linear, "goal": states[-1:]}
+        for name, guess in guesses.items():
+            guess = np.broadcast_to(guess, truth.shape)
+            out.setdefault(f"{name}_{tag}", []).extend(_sq_error(guess, truth))
+            if tag.endswith("all"):
+                continue
+            for group, dims in (groups or {}).items():
+                out.setdefault(f"{name}_{tag}/{group}", []).extend(_sq_error(guess, truth, dims))
+
     for states, ts in zip(episodes, timestamps, strict=True):
         t = states.shape[0]
         frame_tau = float(np.median(np.diff(ts))) / world.horizon_s
-        anchors = rng.integers(1, t, anchors_per_episode)
-        s_0 = torch.from_numpy(states[anchors])
-        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
+        goal = torch.from_numpy(states[-1:])
+        anchors = rng.integers(1, t, anchors_per_episode)  # anywhere: targets past the end are held
         taus = torch.arange(kmax + 1, dtype=torch.float32) * frame_tau
-        pred = world.predict(s_0, goal, taus).numpy()  # (kmax+1, B, N, C)
+        pred = world.predict(torch.from_numpy(states[anchors]), goal.expand(len(anchors), -1, -1), taus).numpy()
         for k in horizons:
-            truth = states[np.minimum(anchors + k, t - 1)]
-            linear = states[anchors] + k * (states[anchors] - states[anchors - 1])
-            for name, guess in (("model", pred[k]), ("copy", states[anchors]), ("linear", linear)):
-                out.setdefault(f"{name}_{k}", []).extend(((guess - truth) ** 2).mean(axis=(1, 2)).tolist())
-    return {k: float(np.mean(v)) for k, v in out.items()}
+            ends = anchors + k
+            out.setdefault(f"past_end_share_{k}", []).extend((ends > t - 1).astype(float).tolist())
+            score(f"{k}_all", pred[k], states, anchors, states[np.minimum(ends, t - 1)])
+            if t - k < 2:
+                continue  # the episode is too short for this horizon
+            inside = rng.integers(1, t - k, anchors_per_episode)
+            grid = torch.arange(k + 1, dtype=torch.float32) * frame_tau
+            ahead = world.predict(torch.from_numpy(states[inside]), goal.expand(len(inside), -1, -1), grid)[-1]
+            score(str(k), ahead.numpy(), states, inside, states[inside + k])
+            out.setdefault(f"samples_{k}", []).append(float(len(inside)))
+    result = {k: float(np.sum(v) if k.startswith("samples") else np.mean(v)) for k, v in out.items()}
+    return result
 
 
 def reconstruction_error(world: ODEWorld, episodes: list[np.ndarray], max_offset: int = 50, seed: int = 0) -> float:
@@ -85,32 +123,67 @@ def latent_ranks(world: ODEWorld, episodes: list[np.ndarray], seed: int = 0) -> 
     }
 
 
-def backward_error(
-    world: ODEWorld, episodes: list[np.ndarray], back: int = 16, seed: int = 0, frames: list[np.ndarray] | None = None
+def planned_ranks(
+    world: ODEWorld,
+    episodes: list[np.ndarray],
+    timestamps: list[np.ndarray],
+    horizons: tuple[int, ...] = (1, 4, 8, 16, 32),
+    samples: int = 5000,
+    seed: int = 0,
 ) -> dict[str, float]:
-    """Receding-horizon backward prediction ``back`` frames back from a random anchor, against
-    the recorded frame and against copying the anchor; with the recorded ``frames`` (and a
-    backbone with a pixel decoder), also in PSNR of the decoded prediction."""
+    """RankMe as the paper computes it: the effective rank of ``samples`` planned latents z_h
+    (integrated from z_0 toward each episode's goal) at each horizon h [frames]
+    (``planned_rank_<h>``), anchors drawn over the episodes and their frames."""
+    rng = np.random.default_rng(seed)
+    which = rng.integers(0, len(episodes), samples)
+    frames = np.array([rng.integers(0, episodes[e].shape[0]) for e in which])
+    s_0 = torch.from_numpy(np.stack([episodes[e][f] for e, f in zip(which, frames, strict=True)]))
+    goal = torch.from_numpy(np.stack([episodes[e][-1] for e in which]))
+    frame_tau = float(np.median(np.diff(timestamps[0]))) / world.horizon_s
+    grid = torch.tensor([0, *horizons], dtype=torch.float32) * frame_tau
+    z = world.latents(s_0, goal, grid).flatten(2).numpy()  # (H+1, B, K·D)
+    return {f"planned_rank_{h}": effective_rank(z[i + 1]) for i, h in enumerate(horizons)}
+
+
+def backward_error(
+    world: ODEWorld,
+    episodes: list[np.ndarray],
+    timestamps: list[np.ndarray],
+    back: int = 16,
+    dtau: float = 0.05,
+    seed: int = 0,
+    frames: list[np.ndarray] | None = None,
+) -> dict[str, float]:
+    """Receding-horizon backward prediction, as the paper's appendix plans it: integrate −v
+    for Δτ = ``dtau``, re-anchor at the decoded state, repeat; a last, shorter step lands
+    exactly ``back`` frames before a random anchor (the frames' length comes from the
+    timestamps). Scored against the recorded frame and against copying the anchor; with
+    the recorded ``frames`` (and a backbone with a pixel decoder), also in PSNR."""
     from odeplan.backbones.conv import psnr
 
     rng = np.random.default_rng(seed)
-    every = max(1, round(0.05 / world.frame_tau))  # frames per re-anchoring step (Δτ ≈ 0.05)
-    steps = max(1, back // every)
     model_err, copy_err, model_psnr, copy_psnr = [], [], [], []
-    for i, states in enumerate(episodes):
-        if states.shape[0] <= steps * every:
+    for i, (states, ts) in enumerate(zip(episodes, timestamps, strict=True)):
+        if states.shape[0] <= back:
             continue
-        anchors = rng.integers(steps * every, states.shape[0], 8)
+        span = back * float(np.median(np.diff(ts))) / world.horizon_s  # [τ]
+        full = int(np.floor(span / dtau + 1e-6))
+        rest = span - full * dtau
+        anchors = rng.integers(back, states.shape[0], 8)
         s = torch.from_numpy(states[anchors])
         goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
-        pred = world.receding(s, goal, steps, dtau=every * world.frame_tau, backward=True)[-1].numpy()
-        truth = states[anchors - steps * every]
-        model_err.extend(((pred - truth) ** 2).mean(axis=(1, 2)).tolist())
-        copy_err.extend(((states[anchors] - truth) ** 2).mean(axis=(1, 2)).tolist())
+        if full:
+            s = world.receding(s, goal, full, dtau=dtau, backward=True)[-1]
+        if rest > 1e-6:
+            s = world.receding(s, goal, 1, dtau=rest, backward=True)[-1]
+        pred = s.numpy()
+        truth = states[anchors - back]
+        model_err.extend(_sq_error(pred, truth))
+        copy_err.extend(_sq_error(states[anchors], truth))
         if frames is not None:
             with torch.inference_mode():
                 decoded = world.backbone.decode(torch.from_numpy(pred)).numpy()
-            real = frames[i][anchors - steps * every]
+            real = frames[i][anchors - back]
             model_psnr.append(psnr(decoded, real))
             copy_psnr.append(psnr(frames[i][anchors], real))
     result = {f"backward_{back}": float(np.mean(model_err)), f"backward_copy_{back}": float(np.mean(copy_err))}
@@ -118,6 +191,51 @@ def backward_error(
         result.update({f"backward_psnr_{back}": float(np.mean(model_psnr)),
                        f"backward_copy_psnr_{back}": float(np.mean(copy_psnr))})  # fmt: skip
     return result
+
+
+def interpolation_errors(
+    world: ODEWorld, episodes: list[np.ndarray], frames: list[np.ndarray] | None = None, seed: int = 0
+) -> dict[str, float]:
+    """A model trained on every third frame, scored on the two skipped frames between
+    observed frames a and a + 3 (in original frames), every method given the same frames:
+    the model predicts forward from a and backward from a + 3 and blends the two by
+    nearness (``interp``), linear interpolation blends a and a + 3 (``linear_interp``).
+    Besides, from a alone: the model forward (``interp_forward``) and holding a
+    (``hold_interp``). With the recorded ``frames``, the decoded predictions in PSNR too."""
+    from odeplan.backbones.conv import psnr
+
+    rng = np.random.default_rng(seed)
+    acc: dict[str, list[float]] = {}
+    fine_tau = world.frame_tau / 3  # the original frame spacing
+    for i, states in enumerate(episodes):
+        t = states.shape[0]
+        if t < 7:
+            continue
+        anchors = 3 * rng.integers(0, (t - 4) // 3, 8)
+        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
+        grid = torch.tensor([0.0, fine_tau, 2 * fine_tau])
+        forward = world.predict(torch.from_numpy(states[anchors]), goal, grid).numpy()
+        backward = world.predict(torch.from_numpy(states[anchors + 3]), goal, -grid).numpy()
+        for k in (1, 2):
+            w = k / 3
+            guesses = {
+                "interp": (1 - w) * forward[k] + w * backward[3 - k],
+                "linear_interp": (1 - w) * states[anchors] + w * states[anchors + 3],
+                "interp_forward": forward[k],
+                "hold_interp": states[anchors],
+            }
+            for name, guess in guesses.items():
+                acc.setdefault(f"{name}_mse", []).extend(_sq_error(guess, states[anchors + k]))
+            if frames is not None:
+                real = frames[i].astype(np.float64)
+                lerp = (1 - w) * real[anchors] + w * real[anchors + 3]
+                with torch.inference_mode():
+                    decoded = world.backbone.decode(torch.from_numpy(guesses["interp"])).numpy()
+                acc.setdefault("interp_psnr", []).append(psnr(decoded, frames[i][anchors + k]))
+                acc.setdefault("linear_interp_psnr", []).append(
+                    psnr(np.round(lerp).astype(np.uint8), frames[i][anchors + k])
+                )
+    return {k: float(np.mean(v)) for k, v in acc.items()}
 
 
 def rollout_ms(world: ODEWorld, tokens: tuple[int, int], frames: int = 64, repeats: int = 20) -> float:
@@ -147,28 +265,33 @@ def pixel_scores(
     seed: int = 0,
 ) -> dict[str, float]:
     """PSNR [dB] and SSIM of decoded predictions (g_obs(g_dyn(z_τ; s_0))) against the recorded
-    frames at each horizon, of copying the anchor frame, of the dynamics reconstruction
+    frames at each horizon (frames inside the episodes), of copying the anchor frame and
+    the goal frame, of the dynamics reconstruction
     through g_dyn(f_dyn(s_t; s_0); s_0) and of the backbone's own reconstruction."""
     from odeplan.backbones.conv import psnr, ssim
 
     conv = world.backbone
     rng = np.random.default_rng(seed)
     acc: dict[str, list[float]] = {}
-    kmax = max(horizons)
     for images, states, ts in zip(frames, tokens, timestamps, strict=True):
         t = states.shape[0]
         frame_tau = float(np.median(np.diff(ts))) / world.horizon_s
-        anchors = rng.integers(0, t, anchors_per_episode)
-        s_0 = torch.from_numpy(states[anchors])
-        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
-        pred = world.predict(s_0, goal, torch.arange(kmax + 1, dtype=torch.float32) * frame_tau)
+        goal = torch.from_numpy(states[-1:])
         with torch.inference_mode():
             for k in horizons:
-                truth = images[np.minimum(anchors + k, t - 1)]
-                decoded = conv.decode(pred[k]).numpy()
+                if t - k < 1:
+                    continue  # too short for this horizon: only frames the episode has are scored
+                anchors = rng.integers(0, t - k, anchors_per_episode)
+                grid = torch.arange(k + 1, dtype=torch.float32) * frame_tau
+                pred = world.predict(torch.from_numpy(states[anchors]), goal.expand(len(anchors), -1, -1), grid)
+                truth = images[anchors + k]
+                decoded = conv.decode(pred[-1]).numpy()
                 acc.setdefault(f"psnr_{k}", []).append(psnr(decoded, truth))
                 acc.setdefault(f"ssim_{k}", []).append(ssim(decoded, truth))
                 acc.setdefault(f"copy_psnr_{k}", []).append(psnr(images[anchors], truth))
+                acc.setdefault(f"goal_psnr_{k}", []).append(psnr(np.broadcast_to(images[-1:], truth.shape), truth))
+            anchors = rng.integers(0, t, anchors_per_episode)
+            s_0 = torch.from_numpy(states[anchors])
             later = np.minimum(anchors + rng.integers(0, 51, len(anchors)), t - 1)
             s_t = torch.from_numpy(states[later])
             rec = world.model.decode(world.model.encode(s_t, s_0), s_0)

@@ -118,7 +118,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import numpy as np
 
     from odeplan.backbones.state import StateBackbone
-    from odeplan.evaluate import backward_error, latent_ranks, prediction_errors, reconstruction_error, rollout_ms
+    from odeplan.evaluate import (
+        backward_error,
+        latent_ranks,
+        planned_ranks,
+        prediction_errors,
+        reconstruction_error,
+        rollout_ms,
+    )
     from odeplan.world import ODEWorld
 
     world = ODEWorld.load(args.checkpoint, args.method, args.step)
@@ -139,18 +146,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
         stamps = [e.timestamps for e in eps]
     held = len(episodes) if args.all else max(1, len(episodes) // 10)
     test_eps, test_ts = episodes[-held:], stamps[-held:]
-    errors = prediction_errors(world, test_eps, test_ts)
+    groups = world.backbone.groups() if not pixels else None
+    errors = prediction_errors(world, test_eps, test_ts, groups=groups)
     result: dict[str, float] = {
-        "mse_16": errors["model_16"], "mse_64": errors["model_64"],
-        "copy_mse_16": errors["copy_16"], "copy_mse_64": errors["copy_64"],
-        "linear_mse_16": errors["linear_16"], "linear_mse_64": errors["linear_64"],
+        **{(f"{name}_" if name != "model" else "") + f"mse_{k}": errors[f"{name}_{k}"]
+           for k in (16, 64) for name in ("model", "copy", "linear", "goal") if f"{name}_{k}" in errors},
+        **{f"past_end_share_{k}": errors[f"past_end_share_{k}"] for k in (16, 64)},
+        **{f"mse_{k}/{g}": errors[f"model_{k}/{g}"] for k in (16, 64) for g in (groups or {})
+           if f"model_{k}/{g}" in errors},
         "dyn_recon_mse": reconstruction_error(world, test_eps),
         **latent_ranks(world, test_eps),
+        **planned_ranks(world, test_eps, test_ts),
         "ms_per_frame": rollout_ms(world, world.model.config.tokens) / 64,
         "episodes": float(held),
     }  # fmt: skip
-    if world.objective != "discrete":
-        result.update(backward_error(world, test_eps, frames=frames[-held:] if frames else None))
+    if not world.stepwise:
+        result.update(backward_error(world, test_eps, test_ts, frames=frames[-held:] if frames else None))
     if frames:
         from odeplan.evaluate import pixel_scores
 

@@ -1,5 +1,6 @@
 """A CI-sized ODEWorld trained on Push demonstrations (state observations) predicts better
-than copying the first frame and than linear extrapolation, 16 frames ahead."""
+than copying the first frame, than linear extrapolation and than copying its goal, 16 frames
+ahead (frames inside the held-out episodes)."""
 
 from __future__ import annotations
 
@@ -22,3 +23,4 @@ def test_ci_size_model_beats_copy_and_linear_extrapolation(tmp_path):
     result = json.loads(report.read_text())
     assert result["model_16"] < result["copy_16"], result
     assert result["model_16"] < result["linear_16"], result
+    assert result["model_16"] < result["goal_16"], result

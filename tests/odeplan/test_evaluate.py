@@ -1,0 +1,111 @@
+"""The world-model scores count what they claim: frames inside episodes, the same frames for
+every interpolator, backward steps of Δτ = 0.05, RankMe on planned latents, per-group errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from odeplan.backbones.state import StateBackbone
+from odeplan.evaluate import backward_error, interpolation_errors, planned_ranks, prediction_errors
+from odeplan.ptflow import ModelConfig, PTFlow
+from odeplan.world import ODEWorld
+
+FRAME_S, HORIZON_S = 0.05, 2.5  # 20 Hz frames, τ-frames of 0.02
+
+
+def ramp_episodes(n: int = 4, t: int = 80) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Two features that grow by 1 and by 0.5 per frame: linear extrapolation and linear
+    interpolation are exact on them wherever the frames exist."""
+    frames = np.arange(t, dtype=np.float32)
+    episode = np.stack([frames, 0.5 * frames], axis=-1)[:, None, :]
+    return [episode.copy() for _ in range(n)], [np.arange(t) * FRAME_S for _ in range(n)]
+
+
+def small_world(frame_tau: float = FRAME_S / HORIZON_S) -> ODEWorld:
+    torch.manual_seed(0)
+    model = PTFlow(ModelConfig(tokens=(1, 2), latent_dim=8, heads=2, depth=1, velocity_hidden=16))
+    backbone = StateBackbone(("a", "b"), np.zeros(2), np.ones(2), sizes=(1, 1))
+    return ODEWorld(model.eval(), backbone, HORIZON_S, frame_tau=frame_tau)
+
+
+def test_inside_scores_leave_out_the_held_goal_frames():
+    episodes, stamps = ramp_episodes()
+    world = small_world()
+    groups = world.backbone.groups()
+    assert groups == {"a": slice(0, 1), "b": slice(1, 2)}
+    errors = prediction_errors(world, episodes, stamps, horizons=(16, 64), groups=groups)
+    # the ramp goes on inside the episode: extrapolation is exact there, and copying is k frames short
+    assert errors["linear_64"] == 0.0 and errors["linear_16"] == 0.0
+    np.testing.assert_allclose(errors["copy_16/a"], 16.0**2)
+    np.testing.assert_allclose(errors["copy_16/b"], 8.0**2)
+    np.testing.assert_allclose(errors["copy_16"], (16.0**2 + 8.0**2) / 2)
+    # past the end the target is held at the goal: extrapolation is wrong, copying the goal right
+    assert errors["linear_64_all"] > 100
+    assert errors["past_end_share_64"] > 0.6 and errors["past_end_share_16"] < 0.4
+    assert errors["goal_64_all"] < errors["goal_64"]
+    assert errors["samples_64"] == 4 * 8
+
+
+def test_episodes_too_short_for_a_horizon_are_left_out_of_it():
+    episodes, stamps = ramp_episodes(n=2, t=40)
+    errors = prediction_errors(small_world(), episodes, stamps, horizons=(16, 64))
+    assert "model_64" not in errors and "model_64_all" in errors and errors["samples_16"] == 16
+
+
+def test_interpolators_get_the_same_two_frames(monkeypatch):
+    """A model that predicts the ramp exactly, forward from a and backward from a + 3, is
+    exact on the skipped frames; so is linear interpolation; holding a is not."""
+    episodes, _ = ramp_episodes(n=2, t=30)
+    world = small_world(frame_tau=3 * FRAME_S / HORIZON_S)  # trained on every third frame
+    fine_tau = FRAME_S / HORIZON_S
+
+    def exact(s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        steps = (taus / fine_tau).view(-1, 1, 1, 1)
+        return s_0.unsqueeze(0) + steps * torch.tensor([1.0, 0.5])
+
+    monkeypatch.setattr(world, "predict", exact)
+    errors = interpolation_errors(world, episodes)
+    assert errors["interp_mse"] < 1e-9 and errors["interp_forward_mse"] < 1e-9
+    assert errors["linear_interp_mse"] == 0.0
+    np.testing.assert_allclose(errors["hold_interp_mse"], (1.25 + 5.0) / 2 / 2)  # k = 1, 2 on both features
+
+
+def test_backward_prediction_steps_by_0_05_and_lands_on_the_frame(monkeypatch):
+    episodes, stamps = ramp_episodes(n=1, t=40)
+    world = small_world()
+    calls = []
+    receding = world.receding
+
+    def spy(s_0, goal, steps, dtau=0.05, backward=False):
+        calls.append((steps, round(dtau, 9), backward))
+        return receding(s_0, goal, steps, dtau, backward)
+
+    monkeypatch.setattr(world, "receding", spy)
+    result = backward_error(world, episodes, stamps, back=16)
+    assert calls == [(6, 0.05, True), (1, 0.02, True)]  # 16 frames = 0.32 τ = 6 × 0.05 + 0.02
+    np.testing.assert_allclose(result["backward_copy_16"], (16.0**2 + 8.0**2) / 2)
+    calls.clear()
+    backward_error(world, episodes, stamps, back=10)
+    assert calls == [(4, 0.05, True)]  # 0.2 τ: whole steps only
+
+
+def test_planned_ranks_are_computed_per_horizon_on_planned_latents():
+    episodes, stamps = ramp_episodes()
+    world = small_world()
+    ranks = planned_ranks(world, episodes, stamps, horizons=(1, 4, 16), samples=200)
+    assert set(ranks) == {"planned_rank_1", "planned_rank_4", "planned_rank_16"}
+    assert all(1.0 <= r <= 8.0 for r in ranks.values())  # at most the latent's 8 dimensions
+
+
+def test_state_backbone_records_each_keys_width():
+    obs = [{"q": np.zeros((5, 3)) + np.arange(5)[:, None], "g": np.ones((5, 2))}]
+    backbone = StateBackbone.fit(obs, keys=("q", "g"))
+    assert backbone.groups() == {"q": slice(0, 3), "g": slice(3, 5)}
+    again = StateBackbone.from_state_dict(backbone.state_dict())
+    assert again.groups() == backbone.groups()
+    older = {k: v for k, v in backbone.state_dict().items() if k != "sizes"}  # saved before widths were kept
+    assert StateBackbone.from_state_dict(older).groups() == {}
+    with pytest.raises(ValueError, match="one width per key"):
+        StateBackbone(("q", "g"), np.zeros(5), np.ones(5), sizes=(3, 3))
