@@ -1,171 +1,292 @@
 """``odeplan bench world-model``: ODEWorld and the paper's baselines, same data and budget.
 
-Every model is trained with the same configuration and steps on the same
-episodes and scored on the same held-out ones (the last tenth):
+Every model is trained with the same configuration and steps on the same episodes.
+The file's episodes are split in order: the first 80 % train, the next tenth
+validates (choices of loss balance, schedules and sizes are made there), the last
+tenth is the test set the reported figures come from. Every model is trained once per
+training seed, and every figure is given as the mean over seeds with its spread.
 
 - ``odeworld``: PT-Flow (first-order supervision, decoupled, stop-gradient);
-- ``discrete``: a JEPA-style next-frame latent predictor (the velocity network as a
-  residual step, matched to the encoding of the next frame);
-- ``no_decoupling``: f_dyn and g_dyn not conditioned on s_0;
-- ``consistency``: the integrated latent matched to the encoding 4 frames ahead
-  instead of first-order supervision;
+- ``discrete``: the paper's next-step predictor z_{t+1} = p_θ(z_t; c), without the
+  s_0 decoupling, matched JEPA-style to the encoding of the next frame;
+- ``discrete_residual``: a stronger next-step predictor, decoupled, conditioned on z_0
+  and residual (z_{t+1} = z_t + p_θ(z_t; z_0, c));
+- ``no_decoupling``: PT-Flow with f_dyn and g_dyn not conditioned on s_0;
+- ``consistency``: the paper's consistency loss, in place of L_rec and L_v: the state
+  decoded after integrating v over k ∈ 1…4 frames, matched to the recorded one;
+- ``consistency_latent``: the integrated latent matched to the encoding 4 frames ahead,
+  plus L_rec;
 - ``no_stopgrad``: PT-Flow without the stop-gradient on its target.
 
-Besides, a PT-Flow model trained on every third frame is scored on the skipped
-frames against linear interpolation of the observed ones (any temporal resolution).
-State observations are scored in the normalised state space. With an image backbone
+Besides, a PT-Flow model trained on every third frame is scored on the skipped frames
+against linear interpolation given the same two frames (any temporal resolution).
+Scores count only frames the episodes have (``odeplan.evaluate``); the goal-copy
+baseline stands beside copying and linear extrapolation. State observations are scored
+in the normalised state space, overall and per observation key. With an image backbone
 (``--backbone DIR``) the MSE figures are in its feature space, and, where the backbone
 has a pixel decoder (the convolutional one), every prediction is also decoded and
-scored in PSNR and SSIM against the recorded frames; the pixel figures are null for
-state observations and for DINOv2, which has no decoder.
+scored in PSNR and SSIM against the recorded frames.
+
+Each trained model keeps its folder (``<out>/<variant>-s<seed>/``) and its scores
+(``scores.json``): a rerun of the same command skips what is done and resumes a model
+cut off mid-training, and processes given different ``--train-seeds`` can share one
+``--out`` and be gathered by a last run with all of them.
 """
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import json
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from odeplan.evaluate import (
     backward_error,
+    interpolation_errors,
     latent_ranks,
     pixel_scores,
+    planned_ranks,
     prediction_errors,
     reconstruction_error,
     rollout_ms,
 )
-from odeplan.ptflow import LossConfig
+from odeplan.exceptions import UsageError
+from odeplan.ptflow import LossConfig, sg_derivative
 from odeplan.train import Trainer, sampler_for, size_preset, state_episodes
 from odeplan.world import ODEWorld
 
+FRAME_UNITS = "frame units"  # λ_v = (frame length in τ)²: the paper's λ_v = 1 with ż per frame, not per τ
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "odeworld": ({}, {}),
-    "discrete": ({}, {"objective": "discrete"}),
+    "discrete": ({"decoupled": False}, {"objective": "discrete"}),
+    "discrete_residual": ({}, {"objective": "discrete_residual"}),
     "no_decoupling": ({"decoupled": False}, {}),
     "consistency": ({}, {"objective": "consistency", "ahead": 4}),
+    "consistency_latent": ({}, {"objective": "consistency_latent", "ahead": 4}),
     "no_stopgrad": ({}, {"stop_gradient": False}),
 }
+EVERY_THIRD = "odeworld_every_third"
+# PT-Flow with one training change each, measured on the validation episodes (by --variants)
+CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
+    "odeworld_inside": ({}, {}, {"inside_share": 0.8}),
+    "odeworld_frame_units": ({}, {"velocity_weight": FRAME_UNITS}, {}),
+}
+SPLITS = ("validation", "test")
 
 
-def _train(
-    name: str,
-    model_kw: dict[str, Any],
-    loss_kw: dict[str, Any],
-    size: str,
-    backbone: Any,
-    episodes: list[np.ndarray],
-    stamps: list[np.ndarray],
-    out: Path,
-    seed: int,
-    progress: bool,
-    lr: float,
-) -> ODEWorld:
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """Episodes (tokens) and timestamps of one split, with the recorded frames for pixels."""
+
+    episodes: list[np.ndarray]
+    stamps: list[np.ndarray]
+    frames: list[np.ndarray] | None = None
+
+
+def split_episodes(
+    episodes: list[np.ndarray], stamps: list[np.ndarray], frames: list[np.ndarray] | None = None
+) -> dict[str, Split]:
+    """train (the first 80 %), validation (the next tenth) and test (the last tenth), in file order."""
+    n = len(episodes)
+    if n < 3:
+        raise UsageError(f"bench world-model needs at least 3 episodes (train, validation, test), got {n}")
+    held = max(1, n // 10)
+    cuts = {"train": slice(0, n - 2 * held), "validation": slice(n - 2 * held, n - held), "test": slice(n - held, n)}
+    return {name: Split(episodes[c], stamps[c], frames[c] if frames is not None else None) for name, c in cuts.items()}
+
+
+def train_variant(
+    folder: Path, model_kw: dict[str, Any], loss_kw: dict[str, Any], size: str, backbone: Any, train: Split,
+    seed: int, lr: float, progress: bool, inside_share: float = 0.0,
+) -> ODEWorld:  # fmt: skip
+    """Train one model in ``folder`` (resuming a checkpoint cut off mid-training), and load it."""
     preset = size_preset(size)
-    config = preset.train_config(seed=seed, lr=lr)
-    model = preset.model_config(backbone.tokens, **model_kw)
-    trainer = Trainer(
-        model,
-        LossConfig(**loss_kw),
-        config,
-        backbone,
-        sampler_for(config, episodes, stamps),
-        out / name,
-    )
-    trainer.run(progress=progress)
-    return ODEWorld.load(out / name / "checkpoint")
+    config = preset.train_config(seed=seed, lr=lr, inside_share=inside_share)
+    sampler = sampler_for(config, train.episodes, train.stamps)
+    if loss_kw.get("velocity_weight") == FRAME_UNITS:
+        loss_kw = {**loss_kw, "velocity_weight": sampler.frame_tau[0] ** 2}
+    model = preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0], **model_kw)
+    trainer = Trainer(model, LossConfig(**loss_kw), config, backbone, sampler, folder)
+    done = folder / "checkpoint" / "config.json"
+    if done.exists():
+        trainer.resume(folder / "checkpoint")
+    if trainer.step < config.steps:
+        trainer.run(progress=progress)
+    return ODEWorld.load(folder / "checkpoint")
 
 
-def interpolation_errors(
-    world: ODEWorld, episodes: list[np.ndarray], frames: list[np.ndarray] | None = None, seed: int = 0
-) -> dict[str, float]:
-    """A model trained on every third frame, scored on the two skipped frames after each observed
-    anchor, beside linear interpolation between the observed frames around them; with the
-    recorded ``frames``, also in PSNR of the decoded predictions (interpolating the pixels)."""
-    from odeplan.backbones.conv import psnr
+def training_summary(log: Path) -> dict[str, float]:
+    """From ``log.csv``: the loss terms and the encoder's gradient from each over the last
+    tenth of training, and E‖ż‖²/Var(z) at the end and at its largest."""
+    with log.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit()]
+    if not rows:
+        return {}
+    tail = rows[-max(1, len(rows) // 10) :]
 
-    rng = np.random.default_rng(seed)
-    model_err, linear_err, model_psnr, linear_psnr = [], [], [], []
-    fine_tau = world.frame_tau / 3  # the original frame spacing
-    for i, states in enumerate(episodes):
-        t = states.shape[0]
-        anchors = 3 * rng.integers(0, (t - 4) // 3, 8)
-        s_0 = torch.from_numpy(states[anchors])
-        goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
-        pred = world.predict(s_0, goal, torch.tensor([0.0, fine_tau, 2 * fine_tau])).numpy()
-        for k in (1, 2):
-            truth = states[anchors + k]
-            linear = states[anchors] + (k / 3) * (states[anchors + 3] - states[anchors])
-            model_err.extend(((pred[k] - truth) ** 2).mean(axis=(1, 2)).tolist())
-            linear_err.extend(((linear - truth) ** 2).mean(axis=(1, 2)).tolist())
-            if frames is not None:
-                real = frames[i].astype(np.float64)
-                lerp = real[anchors] + (k / 3) * (real[anchors + 3] - real[anchors])
-                with torch.inference_mode():
-                    decoded = world.backbone.decode(torch.from_numpy(pred[k])).numpy()
-                model_psnr.append(psnr(decoded, frames[i][anchors + k]))
-                linear_psnr.append(psnr(np.round(lerp).astype(np.uint8), frames[i][anchors + k]))
-    result = {"interp_mse": float(np.mean(model_err)), "linear_interp_mse": float(np.mean(linear_err))}
-    if frames is not None:
-        result.update(interp_psnr=float(np.mean(model_psnr)), linear_interp_psnr=float(np.mean(linear_psnr)))
-    return result
+    def mean(key: str, among: list[dict[str, str]]) -> float | None:
+        values = [float(r[key]) for r in among if r.get(key) not in (None, "")]
+        return float(np.mean(values)) if values else None
+
+    out = {f"final_{k}": mean(k, tail) for k in ("rec", "velocity", "grad_rec_encoder", "grad_velocity_encoder")}
+    ratio = [float(r["zdot_over_zvar"]) for r in rows if r.get("zdot_over_zvar")]
+    out.update(zdot_over_zvar_final=mean("zdot_over_zvar", tail), zdot_over_zvar_max=max(ratio) if ratio else None)
+    return {k: v for k, v in out.items() if v is not None}
 
 
-def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None = None, seed: int = 0,
-                      progress: bool = True, lr: float = 1e-4,
-                      backbone_dir: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
-    """Train and score every variant on state observations, or on the tokens of the image
-    backbone in ``backbone_dir``; returns the JSON of ``odeplan bench world-model``."""
+def score_world(world: ODEWorld, split: Split, backbone: Any, sparse: bool = False) -> dict[str, float]:
+    """Every held-out figure of one model on one split (for the every-third-frame model:
+    the interpolation test only)."""
+    if sparse:
+        return interpolation_errors(world, split.episodes, split.frames)
+    groups = backbone.groups() if hasattr(backbone, "groups") else None
+    scores = prediction_errors(world, split.episodes, split.stamps, groups=groups)
+    scores["dyn_recon_mse"] = reconstruction_error(world, split.episodes)
+    scores.update(latent_ranks(world, split.episodes))
+    scores.update(planned_ranks(world, split.episodes, split.stamps))
+    if not world.stepwise:
+        scores.update(backward_error(world, split.episodes, split.stamps, frames=split.frames))
+    if split.frames is not None:
+        scores.update(pixel_scores(world, split.frames, split.episodes, split.stamps))
+    return scores
+
+
+def target_shares(episodes: list[np.ndarray], stamps: list[np.ndarray], backbone: Any) -> dict[str, float]:
+    """Each observation key's share of E‖ṡ‖² in the training targets (token units per τ),
+    and the RMS of ṡ per key: which dimensions the velocity loss mostly answers to."""
+    groups = backbone.groups() if hasattr(backbone, "groups") else {}
+    if not groups:
+        return {}
+    horizon = size_preset("ci").train_config().horizon_s
+    sq = []
+    for states, ts in zip(episodes, stamps, strict=True):
+        frame_tau = float(np.median(np.diff(ts))) / horizon
+        sq.append((sg_derivative(states, np.arange(states.shape[0])) / frame_tau) ** 2)
+    power = np.concatenate(sq).mean(axis=(0, 1))  # per feature
+    total = float(power.sum())
+    out = {f"share/{k}": float(power[d].sum() / total) for k, d in groups.items()}
+    out.update({f"rms/{k}": float(np.sqrt(power[d].mean())) for k, d in groups.items()})
+    return out
+
+
+def spread(values: Sequence[float]) -> dict[str, Any]:
+    """mean, std (over seeds, ddof 0), min, max and the values themselves."""
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+            "values": v.tolist()}  # fmt: skip
+
+
+def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None = None,
+                      seeds: Sequence[int] = (0, 1, 2), progress: bool = True, lr: float = 1e-4,
+                      backbone_dir: str | Path | None = None, std_floor: float | None = None,
+                      limit: int | None = None, variants: Sequence[str] | None = None,
+                      inside_share: float = 0.0) -> dict[str, Any]:  # fmt: skip
+    """Train and score every variant (or the named ``variants``) once per seed on state
+    observations, or on the tokens of the image backbone in ``backbone_dir``; returns the
+    JSON of ``odeplan bench world-model``. ``limit``: use the file's first episodes only."""
+    names = list(variants) if variants else [*VARIANTS, EVERY_THIRD]
+    known = [*VARIANTS, EVERY_THIRD, *CHOICES]
+    unknown = [n for n in names if n not in known]
+    if unknown or not seeds:
+        raise UsageError(f"variants must be among {known} and seeds not empty, got {unknown}")
     backbone: Any
     frames: list[np.ndarray] | None = None
     if backbone_dir is None:
-        backbone, episodes, stamps, _ = state_episodes(data)
+        from odeplan.backbones.state import STD_FLOOR
+
+        backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor or STD_FLOOR)
     else:
         from odeplan.backbones.images import image_training_set
 
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress)
-    held = max(1, len(episodes) // 10)
-    train_eps, test_eps, train_ts, test_ts = episodes[:-held], episodes[-held:], stamps[:-held], stamps[-held:]
-    test_frames = frames[-held:] if frames is not None else None
+    if limit:
+        episodes, stamps, frames = episodes[:limit], stamps[:limit], frames[:limit] if frames is not None else None
+    splits = split_episodes(episodes, stamps, frames)
     folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="odeplan-bench-"))
     obs = "state" if backbone_dir is None else f"pixels ({backbone.kind})"
-    result: dict[str, Any] = {"size": size, "obs": obs, "lr": lr, "train_episodes": len(train_eps),
-                              "test_episodes": held}  # fmt: skip
-    result.update(dict.fromkeys(("ae_psnr", "copy_psnr_16", "copy_psnr_64", "interp_psnr", "linear_interp_psnr",
-                                 "backward_psnr_16", "backward_copy_psnr_16")))  # fmt: skip
-    worlds = {}
-    pixel_keys = ("psnr_16", "psnr_64", "ssim_16", "ssim_64", "dyn_recon_psnr")
-    for name, (model_kw, loss_kw) in VARIANTS.items():
-        world = _train(name, model_kw, loss_kw, size, backbone, train_eps, train_ts, folder, seed, progress, lr)
-        worlds[name] = world
-        errors = prediction_errors(world, test_eps, test_ts)
-        ranks = latent_ranks(world, test_eps)
-        cfg = world.model.config
-        result[name] = {
-            "state_mse_16": errors["model_16"],
-            "state_mse_64": errors["model_64"],
-            "dyn_recon_mse": reconstruction_error(world, test_eps),
-            "effective_rank": ranks["effective_rank"],
-            "latent_dim": cfg.latent_tokens * cfg.latent_dim,
-            **dict.fromkeys(pixel_keys),
-        }  # fmt: skip
-        if test_frames is not None:
-            scores = pixel_scores(world, test_frames, test_eps, test_ts)
-            result[name].update({k: scores[k] for k in pixel_keys})
-            result.update(ae_psnr=scores["ae_psnr"], copy_psnr_16=scores["copy_psnr_16"],
-                          copy_psnr_64=scores["copy_psnr_64"])  # fmt: skip
-        result["copy_state_mse_16"], result["copy_state_mse_64"] = errors["copy_16"], errors["copy_64"]
-        result["linear_state_mse_16"], result["linear_state_mse_64"] = errors["linear_16"], errors["linear_64"]
-        result["feature_effective_rank"] = ranks["feature_effective_rank"]
-    sub_eps = [e[::3] for e in train_eps]
-    sub_ts = [ts[::3] for ts in train_ts]
-    sparse = _train("odeworld_every_third", {}, {}, size, backbone, sub_eps, sub_ts, folder, seed, progress, lr)
-    result.update(interpolation_errors(sparse, test_eps, test_frames))
-    result.update(backward_error(worlds["odeworld"], test_eps, frames=test_frames))
-    result["rollout64_ms"] = rollout_ms(worlds["odeworld"], backbone.tokens)
-    result["run_folder"] = str(folder)
-    result["train_config"] = dataclasses.asdict(size_preset(size).train_config(lr=lr))
-    return result
+    runs: dict[str, dict[int, dict[str, Any]]] = {}
+    last: dict[str, ODEWorld] = {}
+    for seed in seeds:
+        for name in names:
+            run = folder / f"{name}-s{seed}"
+            scored = run / "scores.json"
+            if scored.exists():
+                runs.setdefault(name, {})[seed] = json.loads(scored.read_text())
+                continue
+            if name == EVERY_THIRD:
+                train = splits["train"]
+                sub = Split([e[::3] for e in train.episodes], [ts[::3] for ts in train.stamps])
+                world = train_variant(run, {}, {}, size, backbone, sub, seed, lr, progress, inside_share)
+            else:
+                model_kw, loss_kw, train_kw = CHOICES[name] if name in CHOICES else (*VARIANTS[name], {})
+                share = train_kw.get("inside_share", inside_share)
+                world = train_variant(run, model_kw, loss_kw, size, backbone, splits["train"], seed, lr, progress,
+                                      share)  # fmt: skip
+            result = {s: score_world(world, splits[s], backbone, name == EVERY_THIRD) for s in SPLITS}
+            result["training"] = training_summary(run / "log.csv")
+            scored.write_text(json.dumps(result, indent=1))
+            runs.setdefault(name, {})[seed] = result
+            last[name] = world
+    summary: dict[str, Any] = {
+        "size": size, "obs": obs, "lr": lr, "seeds": list(seeds), "data": str(data),
+        "episodes": {k: len(v.episodes) for k, v in splits.items()},
+        "std_floor": float(std_floor or 0.0) or None, "inside_share": inside_share,
+    }  # fmt: skip
+    for split in SPLITS:
+        summary[split] = {}
+        for name, by_seed in runs.items():
+            per = [by_seed[s][split] for s in seeds if s in by_seed]
+            keys = sorted(set().union(*(p.keys() for p in per)))
+            summary[split][name] = {k: spread([p[k] for p in per if k in p]) for k in keys}
+    summary["training"] = {
+        name: {k: spread([by_seed[s]["training"][k] for s in seeds if k in by_seed[s]["training"]])
+               for k in by_seed[seeds[0]]["training"]}
+        for name, by_seed in runs.items() if seeds[0] in by_seed and by_seed[seeds[0]].get("training")
+    }  # fmt: skip
+    if "odeworld" in last:
+        summary["rollout64_ms"] = rollout_ms(last["odeworld"], backbone.tokens)
+    train = splits["train"]
+    summary["velocity_target_share"] = target_shares(train.episodes, train.stamps, backbone)
+    summary["targets"] = targets(summary["test"])
+    summary["run_folder"] = str(folder)
+    summary["train_config"] = dataclasses.asdict(size_preset(size).train_config(lr=lr, inside_share=inside_share))
+    return summary
+
+
+def _beats(scores: dict[str, Any], better: str, worse: str, key: str, worse_key: str | None = None) -> dict[str, Any]:
+    """Whether ``better``'s ``key`` lies below ``worse``'s beyond the seeds' spread: its
+    largest value under the other's smallest (a baseline without seeds has one value)."""
+    a = scores.get(better, {}).get(key)
+    b = scores.get(worse, {}).get(worse_key or key)
+    if a is None or b is None:
+        return {"better": better, "worse": worse, "metric": key, "passed": None}
+    return {"better": better, "worse": worse, "metric": key, "better_mean": a["mean"], "better_std": a["std"],
+            "worse_mean": b["mean"], "worse_std": b["std"], "passed": bool(a["max"] < b["min"])}  # fmt: skip
+
+
+def targets(test: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's orderings on the test episodes, each passed or failed."""
+    base = test.get("odeworld", {})
+    baselines = {
+        name: {k.replace(f"{name}_", "model_", 1): v for k, v in base.items() if k.startswith(f"{name}_")}
+        for name in ("copy", "goal", "linear")
+    }
+    scores = {**test, **{f"{n} baseline": b for n, b in baselines.items()}}
+    checks = []
+    for rival in ("discrete", "consistency", "discrete_residual", "consistency_latent"):
+        checks += [_beats(scores, "odeworld", rival, f"model_{k}") for k in (16, 64)]
+    checks.append(_beats(scores, "odeworld", "goal baseline", "model_64"))
+    checks += [_beats(scores, "odeworld", "no_decoupling", f"model_{k}") for k in (16, 64)]
+    sparse = test.get(EVERY_THIRD, {})
+    if sparse:
+        scores["linear interpolation"] = {"interp_mse": sparse.get("linear_interp_mse")}
+        checks.append(_beats(scores, EVERY_THIRD, "linear interpolation", "interp_mse"))
+    if "backward_16" in base:
+        scores["copy (backward)"] = {"backward_16": base["backward_copy_16"]}
+        checks.append(_beats(scores, "odeworld", "copy (backward)", "backward_16"))
+    return checks

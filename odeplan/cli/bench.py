@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from odeplan.cli.args import TASK_CHOICES, table, write_json
 from odeplan.exceptions import UsageError
@@ -133,7 +134,7 @@ def world_model_demos(args: argparse.Namespace) -> int:
 
 
 def _bench_world(args: argparse.Namespace) -> int:
-    from odeplan.bench_world import VARIANTS, bench_world_model
+    from odeplan.bench_world import bench_world_model
 
     data = args.data
     if args.backbone and data is None:
@@ -145,22 +146,59 @@ def _bench_world(args: argparse.Namespace) -> int:
         data = str(Path(args.out or "runs/bench_world") / f"push_state_{episodes}.hdf5")
         collect("push", episodes, data, image_size=0, progress=not args.quiet)
     result = bench_world_model(
-        data, args.size, out=args.out, progress=not args.quiet, lr=args.lr or 1e-4, backbone_dir=args.backbone
-    )
-    pixels = result["odeworld"]["psnr_16"] is not None
-    cols = ["state_mse_16", "state_mse_64", "dyn_recon_mse", "effective_rank", "latent_dim"]
-    cols += ["psnr_16", "psnr_64", "ssim_64", "dyn_recon_psnr"] if pixels else []
-    rows = [[name, *(result[name][c] for c in cols)] for name in VARIANTS]
-    blank = [""] * (len(cols) - 2)
-    copy_psnr = [result["copy_psnr_16"], result["copy_psnr_64"], "", ""] if pixels else []
-    rows.append(["copy first frame", result["copy_state_mse_16"], result["copy_state_mse_64"], *blank[:3], *copy_psnr])
-    rows.append(["linear extrapolation", result["linear_state_mse_16"], result["linear_state_mse_64"], *blank])
-    unit = "feature" if result["obs"] != "state" else "state"
-    print(table(rows, ["model", *(c.replace("state_mse", f"{unit} MSE").replace("_", " ") for c in cols)]))
-    extra = ["interp_mse", "linear_interp_mse", "backward_16", "backward_copy_16", "rollout64_ms"]
-    extra += (
-        ["ae_psnr", "interp_psnr", "linear_interp_psnr", "backward_psnr_16", "backward_copy_psnr_16"] if pixels else []
-    )
-    print(table([[k, result[k]] for k in [*extra, "feature_effective_rank"]], ["", "value"]))
+        data, args.size, out=args.out, seeds=args.train_seeds, progress=not args.quiet, lr=args.lr or 1e-4,
+        backbone_dir=args.backbone, std_floor=args.std_floor, limit=args.limit,
+        variants=args.variants.split(",") if args.variants else None, inside_share=args.inside_share,
+    )  # fmt: skip
+    print(world_model_tables(result))
     write_json(args.json, result)
     return 0
+
+
+def _pm(entry: dict[str, Any] | None) -> str:
+    """mean ± std over seeds ('' when absent)."""
+    if not entry:
+        return ""
+    return f"{entry['mean']:.4g} ± {entry['std']:.2g}" if entry["std"] else f"{entry['mean']:.4g}"
+
+
+def world_model_tables(result: dict[str, Any]) -> str:
+    """The test-episode table (mean ± std over seeds), the baselines, per-group errors and
+    the targets with pass/fail."""
+    test = result["test"]
+    pixels = any("psnr_16" in v for v in test.values())
+    unit = "feature" if result["obs"] != "state" else "state"
+    cols = ["model_16", "model_64", "model_64_all", "dyn_recon_mse", "planned_rank_16", "effective_rank"]
+    cols += ["psnr_16", "psnr_64", "ssim_64", "dyn_recon_psnr"] if pixels else []
+    rows = [[name, *(_pm(scores.get(c)) for c in cols)] for name, scores in test.items() if "model_16" in scores]
+    base = test.get("odeworld") or next(iter(test.values()))
+    for name, label in (("copy", "copy first frame"), ("linear", "linear extrapolation"), ("goal", "copy the goal")):
+        rows.append([label, _pm(base.get(f"{name}_16")), _pm(base.get(f"{name}_64")), _pm(base.get(f"{name}_64_all")),
+                     *[""] * (len(cols) - 3)])  # fmt: skip
+    header = ["model (test episodes)", f"{unit} MSE 16", f"{unit} MSE 64", "MSE 64 incl. past end",
+              "dyn recon MSE", "planned rank @16", "encoded rank", *cols[6:]]  # fmt: skip
+    parts = [table(rows, header)]
+    groups = sorted({k.split("/")[1] for k in base if "/" in k})
+    if groups:
+        grows = [[name, *(_pm(scores.get(f"model_64/{g}")) for g in groups)] for name, scores in test.items()
+                 if "model_16" in scores]  # fmt: skip
+        grows += [[f"{b} baseline", *(_pm(base.get(f"{b}_64/{g}")) for g in groups)] for b in ("copy", "goal")]
+        parts.append(table(grows, ["MSE at 64 frames by group", *groups]))
+    extra = {**{k: base.get(k) for k in ("backward_16", "backward_copy_16", "past_end_share_64")},
+             **{k: test.get("odeworld_every_third", {}).get(k) for k in
+                ("interp_mse", "linear_interp_mse", "interp_forward_mse", "hold_interp_mse")}}  # fmt: skip
+    parts.append(table([[k, _pm(v)] for k, v in extra.items() if v], ["", "value (test)"]))
+    checks = [_check_row(c) for c in result["targets"]]
+    parts.append(table(checks, ["target", "metric", "ours", "theirs", "beyond spread"]))
+    return "\n\n".join(parts)
+
+
+def _check_row(check: dict[str, Any]) -> list[str]:
+    """One target: the ordering, the metric, both sides (mean ± std) and the verdict."""
+    verdict = {True: "pass", False: "FAIL", None: "n/a"}[check["passed"]]
+    row = [f"{check['better']} < {check['worse']}", check["metric"]]
+    if check["passed"] is None:
+        return [*row, "", "", verdict]
+    ours = _pm({"mean": check["better_mean"], "std": check["better_std"]})
+    theirs = _pm({"mean": check["worse_mean"], "std": check["worse_std"]})
+    return [*row, ours, theirs, verdict]

@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
     p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
     p.add_argument("--lr", type=positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
+    p.add_argument("--train-seeds", type=int_list, default=(0, 1, 2), help="world-model: training seeds (0,1,2)")
+    p.add_argument("--variants", default=None, help="world-model: comma-separated variants (default: all)")
+    p.add_argument("--std-floor", type=positive_float, default=None, help="world-model: state std floor (1e-3)")
+    p.add_argument("--limit", type=positive_int, default=None, help="world-model: use the file's first N episodes")
+    p.add_argument("--inside-share", type=float, default=0.0,
+                   help="world-model: share of training targets placed inside their episode (0)")  # fmt: skip
     p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
     p.add_argument(
         "--suite",

@@ -121,7 +121,7 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     argv = ["train", "--data", str(data), "--out", str(run), "--obs", "pixels", "--backbone", str(tmp_path / "conv")]
     assert main([*argv, "--size", "ci", "--steps", "20", "--quiet"]) == 0
     result = json.loads((run / "eval.json").read_text())
-    assert {"psnr_16", "ssim_64", "dyn_recon_psnr", "ae_psnr", "copy_psnr_16"} <= result.keys()
+    assert {"psnr_16", "ssim_16", "dyn_recon_psnr", "ae_psnr", "copy_psnr_16", "goal_psnr_16"} <= result.keys()
     assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "8", "--backward",
                  "--gif", "--out", str(tmp_path / "p_px")]) == 0  # fmt: skip
     assert (tmp_path / "p_px" / "predict.gif").stat().st_size > 1000
@@ -145,12 +145,25 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     )  # a few steps: the plumbing, not quality
     out = tmp_path / "world.json"
     argv = ["bench", "world-model", "--data", str(data), "--backbone", str(tmp_path / "conv"), "--lr", "1e-3"]
-    assert main([*argv, "--out", str(tmp_path / "bw"), "--json", str(out), "--quiet"]) == 0
+    argv += ["--out", str(tmp_path / "bw"), "--train-seeds", "0,1", "--quiet"]
+    assert main([*argv, "--json", str(out)]) == 0
     result = json.loads(out.read_text())
-    assert result["obs"] == "pixels (conv)" and result["lr"] == 1e-3
+    assert result["obs"] == "pixels (conv)" and result["lr"] == 1e-3 and result["seeds"] == [0, 1]
+    assert result["episodes"] == {"train": 2, "validation": 1, "test": 1}
     for name in bench_world.VARIANTS:
-        assert all(isinstance(result[name][k], float) for k in ("psnr_16", "ssim_64", "dyn_recon_psnr")), name
-    for key in ("ae_psnr", "copy_psnr_16", "interp_psnr", "linear_interp_psnr", "backward_psnr_16"):
-        assert 0 < result[key] < 100, key
-    assert "feature MSE 16" in capsys.readouterr().out
+        scores = result["test"][name]
+        assert all(len(scores[k]["values"]) == 2 for k in ("psnr_16", "ssim_16", "dyn_recon_psnr", "model_16")), name
+    sparse = result["test"][bench_world.EVERY_THIRD]
+    for key in ("interp_psnr", "linear_interp_psnr"):
+        assert 0 < sparse[key]["mean"] < 100, key
+    for key in ("ae_psnr", "copy_psnr_16", "goal_psnr_16", "backward_psnr_16"):
+        assert 0 < result["test"]["odeworld"][key]["mean"] < 100, key
+    assert {c["worse"] for c in result["targets"]} >= {"discrete", "consistency", "goal baseline", "no_decoupling"}
+    printed = capsys.readouterr().out
+    assert "feature MSE 16" in printed and "beyond spread" in printed
+    # a rerun finds every model scored and trains nothing
+    monkeypatch.setattr(bench_world, "train_variant", lambda *a, **k: pytest.fail("retrained a finished model"))
+    assert main([*argv, "--json", str(tmp_path / "again.json")]) == 0
+    assert json.loads((tmp_path / "again.json").read_text())["test"] == result["test"]
     assert main(["bench", "world-model", "--backbone", str(tmp_path / "conv")]) == 2  # no --data
+    assert main(["bench", "world-model", "--data", str(data), "--variants", "odeworld,bogus", "--quiet"]) == 2
