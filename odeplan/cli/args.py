@@ -9,6 +9,10 @@ from pathlib import Path
 from typing import Any
 
 TASK_CHOICES = ("reach", "push", "pickplace", "drawer")
+LATENCY_HELP = (
+    "charge this many ms of compute to simulated time at every plan instead of the measured time, so "
+    "the run gives the same results on any machine and load (default: measured)"
+)
 TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3, metaworld-torque:<task>-v3 or gym:Pusher-v5"
 
 
@@ -77,6 +81,16 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a positive finite number, got {value}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value}")
     return value
 
 

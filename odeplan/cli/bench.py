@@ -72,7 +72,7 @@ def _bench_robust(args: argparse.Namespace) -> int:
 
     result = bench_robust(
         args.task or "push", args.policy, args.mode, args.checkpoint, args.disturbances, args.episodes, args.seed,
-        args.scale, args.video_failures, progress=not args.quiet,
+        args.scale, args.video_failures, progress=not args.quiet, latency_ms=args.latency_ms,
     )  # fmt: skip
     nominal = result["nominal"]
     rows = [["nominal", nominal["success_rate"], 1.0, nominal["time_to_success_s"], nominal["limit_violations"],

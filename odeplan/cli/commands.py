@@ -198,10 +198,12 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from sims.runs import run
 
+    fixed = {} if args.latency_ms is None else {"charged_latency_s": args.latency_ms / 1e3}
     summary = run(
         args.task, args.policy, args.episodes, args.seed, args.checkpoint, args.mode, args.video,
-        progress=not args.quiet,
+        progress=not args.quiet, **fixed,
     )  # fmt: skip
+    summary["latency"] = "measured" if args.latency_ms is None else f"fixed {args.latency_ms} ms"
     print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))
     write_json(args.json, summary)
     return 0

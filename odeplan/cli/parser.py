@@ -7,12 +7,14 @@ import sys
 from collections.abc import Sequence
 
 from odeplan.cli.args import (
+    LATENCY_HELP,
     TASK_CHOICES,
     TASK_HELP,
     image_size_arg,
     int_list,
     key_list,
     key_values,
+    nonnegative_float,
     positive_float,
     positive_int,
     rate_arg,
@@ -79,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scale", type=positive_float, default=1.0, help="robust: times the default magnitudes")
     p.add_argument("--video-failures", default=None, help="robust: a folder for a video of each failed episode")
+    p.add_argument("--latency-ms", type=nonnegative_float, default=None, help="robust: " + LATENCY_HELP)
     p.add_argument("--steps", type=positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
@@ -244,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="folder with world/, idm-<mode>/, bc/ (default: shipped)")
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
     p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
+    p.add_argument("--latency-ms", type=nonnegative_float, default=None, help=LATENCY_HELP)
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)

@@ -30,9 +30,10 @@ KEPT = ("success_rate", "time_to_success_s", "limit_violations", "faults", "dive
 def bench_robust(
     task: str = "push", policy: str = "planner", mode: str = "velocity", checkpoint: str | Path | None = None,
     disturbances: str | None = None, episodes: int = 50, seed: int = 1000, scale: float = 1.0,
-    video_failures: str | Path | None = None, progress: bool = True,
+    video_failures: str | Path | None = None, progress: bool = True, latency_ms: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """The nominal run and one run per disturbance on seeds ``seed …`` (see the module docstring)."""
+    """The nominal run and one run per disturbance on seeds ``seed …`` (see the module docstring);
+    ``latency_ms``: charge that compute time to every plan instead of the measured one."""
     from sims.runs import default_checkpoint
 
     if policy not in POLICIES:
@@ -47,9 +48,11 @@ def bench_robust(
     env = registry.make_env(task, image_size=64 if obs_kind == "pixels" else 0)
     out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
                            "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
-                           "episodes": episodes, "scale": scale, "disturbances": {}}  # fmt: skip
+                           "episodes": episodes, "scale": scale, "disturbances": {},
+                           "latency": "measured" if latency_ms is None else f"fixed {latency_ms} ms"}  # fmt: skip
+    fixed = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
     try:
-        driver, world = make_driver(policy, env, checkpoint, mode)
+        driver, world = make_driver(policy, env, checkpoint, mode, **fixed)
         view = registry.make_view(env, world) if video_failures else None
         nominal = _run(env, driver, Disturbance(), episodes, seed, view, video_failures, progress, policy)
         out["nominal"] = nominal

@@ -62,8 +62,10 @@ def test_collect_train_train_idm_run_chain(tmp_path):
     for policy in ("planner", "bc", "open-loop"):
         report = tmp_path / f"{policy}.json"
         argv = ["run", "--checkpoint", str(ck), "--policy", policy, "--episodes", "1", "--json", str(report)]
-        assert main([*argv, "--quiet"]) == 0
+        assert main([*argv, "--quiet", *(["--latency-ms", "3"] if policy == "planner" else [])]) == 0
         result = json.loads(report.read_text())
+        if policy == "planner":  # every plan charged 3 ms, whatever this machine took
+            assert result["latency"] == "fixed 3.0 ms" and result["replan_ms_p50"] == pytest.approx(3.0)
         assert {"success_rate", "limit_violations", "missed_deadlines", "replan_ms_p50", "episodes_detail"} <= set(
             result
         )
@@ -84,6 +86,7 @@ def test_collect_train_train_idm_run_chain(tmp_path):
         (["collect", "--image-size", "7", "--out", "x.hdf5"], "image size must be 0"),
         (["bench", "planner"], "invalid choice: 'planner'"),
         (["run", "--policy", "teleop"], "invalid choice: 'teleop'"),
+        (["run", "--latency-ms", "-2"], "expected a finite number >= 0, got -2.0"),
         (["train-idm", "--world", "w", "--data", "d", "--out", "o", "--lr", "-1"], "expected a positive finite number"),
     ],
 )

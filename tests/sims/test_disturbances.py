@@ -179,8 +179,9 @@ def test_bench_robust_end_to_end_the_planner_survives_stale_observations(tmp_pat
 
     report = tmp_path / "robust.json"
     assert main(["bench", "robust", "--task", "push", "--disturbances", "stale", "--episodes", "4", "--json",
-                 str(report), "--quiet"]) == 0  # fmt: skip
+                 str(report), "--latency-ms", "2", "--quiet"]) == 0  # fmt: skip
     result = json.loads(report.read_text())
+    assert result["latency"] == "fixed 2.0 ms"
     stale = result["disturbances"]["stale"]
     assert stale["applicable"] and stale["magnitudes"] == {"share": 0.3}
     assert stale["success_rate"] >= 0.75 and stale["limit_violations"] == 0 and stale["diverged"] == 0
