@@ -8,12 +8,16 @@ batch 64, for several latent sizes and solver step counts; the same models are
 also rolled out with the discrete next-step predictor to the same horizon (one
 step per 20 Hz frame) in the same run. Timing does not depend on the weights,
 so the models here are freshly initialised at the sizes of the trained ones.
+
+``bench_checkpoint`` times a trained checkpoint instead, every head it holds, from a real
+observation dict of its task to targets, as the closed loop calls ``plan`` and ``step``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,6 +25,7 @@ import torch
 
 from odeplan.backbones.conv import ConvBackbone, ConvConfig
 from odeplan.backbones.state import StateBackbone
+from odeplan.exceptions import UsageError
 from odeplan.idm import TARGET_DIM, IDMConfig, InverseDynamics
 from odeplan.planner import Planner, PlannerConfig
 from odeplan.ptflow import ModelConfig, PTFlow
@@ -136,3 +141,108 @@ def bench_replan(
         "headline": {k: head[k] for k in ("obs", "latent_dim", "solver_steps", "batch")},
         "rows": rows,
     }
+
+
+class NetworkClock:
+    """Wall time spent inside the given modules' forward passes (forward hooks), so that the
+    rest of a plan's time can be told apart: Python, tensor glue and the framework."""
+
+    def __init__(self, modules: list[torch.nn.Module]) -> None:
+        self.seconds = 0.0
+        self._start: dict[int, float] = {}
+        self.handles = []
+        for m in modules:
+            self.handles.append(m.register_forward_pre_hook(self._enter))
+            self.handles.append(m.register_forward_hook(self._leave))
+
+    def _enter(self, module: torch.nn.Module, _: Any) -> None:
+        self._start[id(module)] = time.perf_counter()
+
+    def _leave(self, module: torch.nn.Module, _: Any, __: Any) -> None:
+        self.seconds += time.perf_counter() - self._start.pop(id(module))
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.remove()
+
+
+def _networks(planner: Planner) -> list[torch.nn.Module]:
+    """The top-level networks a plan evaluates: backbone (pixels), f_dyn, g_dyn, v_θ, the head."""
+    model = planner.world.model
+    nets = [model.encoder, model.decoder, model.velocity, *planner.idm.children()]
+    if isinstance(planner.world.backbone, torch.nn.Module):
+        nets.append(planner.world.backbone)
+    return nets
+
+
+def _stack(observation: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
+    return {k: np.repeat(np.asarray(v)[None], batch, axis=0) for k, v in observation.items()}
+
+
+def time_checkpoint_head(
+    planner: Planner, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
+    batches: tuple[int, ...] = (1, 8, 64), repeats: int = 200,
+) -> dict[str, Any]:  # fmt: skip
+    """A trained planner timed as the closed loop uses it, from the observation dict to targets,
+    on the calling thread: ``plan`` per stage (p50, p99) at each batch size, with the share of
+    its time outside the networks' own forward passes, and ``step`` (one replan per call, as
+    when one is due every Δτ) at batch 1."""
+    rows = []
+    clock = NetworkClock(_networks(planner))
+    try:
+        for batch in batches:
+            obs, g = _stack(observation, batch), _stack(goal, batch)
+            n = repeats if batch == 1 else max(10, repeats // (4 * batch) + 10)
+            stages: dict[str, list[float]] = {}
+            outside = []
+            for k in range(n + 5):
+                clock.seconds = 0.0
+                plan = planner.plan(obs, g)
+                if k >= 5:  # warm-up
+                    for name, ms in plan.timing_ms.items():
+                        stages.setdefault(name, []).append(ms)
+                    outside.append(1.0 - clock.seconds * 1e3 / plan.timing_ms["total"])
+            row: dict[str, Any] = {"batch": batch}
+            for name, v in stages.items():
+                row[f"{name}_ms_p50"], row[f"{name}_ms_p99"] = float(np.median(v)), float(np.percentile(v, 99))
+            row["outside_networks_share"] = float(np.median(outside))
+            row["replans_per_s"] = 1e3 * batch / row["total_ms_p50"]
+            rows.append(row)
+    finally:
+        clock.close()
+    planner.reset(goal)
+    period = planner.period_s
+    steps = []
+    for k in range(repeats + 5):
+        start = time.perf_counter()
+        planner.step(observation, k * period)  # a plan is due at every call
+        if k >= 5:
+            steps.append((time.perf_counter() - start) * 1e3)
+    return {"plan": rows, "step_ms_p50": float(np.median(steps)), "step_ms_p99": float(np.percentile(steps, 99))}
+
+
+def bench_checkpoint(
+    checkpoint: str | Path, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
+    modes: tuple[str, ...] | None = None, batches: tuple[int, ...] = (1, 8, 64), repeats: int = 200,
+    progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Every head of a trained checkpoint (``idm-<mode>/``, ``bc/``) timed on one thread by
+    ``time_checkpoint_head`` from a real observation and goal of its task."""
+    from tqdm import tqdm
+
+    root = Path(checkpoint)
+    heads = [p.name for p in sorted(root.iterdir()) if p.name.startswith("idm-") or p.name == "bc"]
+    if modes:
+        heads = [h for h in heads if h.removeprefix("idm-") in modes]
+    if not heads:
+        raise UsageError(f"{root} holds no head (idm-<mode>/ or bc/) to time")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {"checkpoint": str(root), "threads": 1, "heads": {}}
+    try:
+        for head in tqdm(heads, desc="bench replan (checkpoint)", disable=not progress):
+            planner = Planner.load(root / "world", root / head)
+            out["heads"][head] = time_checkpoint_head(planner, observation, goal, batches, repeats)
+    finally:
+        torch.set_num_threads(threads)
+    return out

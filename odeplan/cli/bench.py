@@ -92,13 +92,24 @@ def _bench_robust(args: argparse.Namespace) -> int:
 
 
 def _bench_replan(args: argparse.Namespace) -> int:
-    from odeplan.bench_replan import bench_replan
+    from odeplan.bench_replan import bench_checkpoint, bench_replan
     from odeplan.world import ODEWorld
+    from sims import registry
+    from sims.core.drivers import checkpoint_obs
     from sims.runs import default_checkpoint, run
 
     quick = args.size == "ci"
     task = args.task or "push"
     checkpoint = args.checkpoint or default_checkpoint(task)
+    env = registry.make_env(task, image_size=64 if checkpoint_obs(checkpoint) == "pixels" else 0)
+    try:
+        observation = env.reset(args.seed)
+        assert env.goal is not None
+        goal = env.goal.observation()
+    finally:
+        env.close()
+    trained = bench_checkpoint(checkpoint, observation, goal, repeats=50 if quick else 300, progress=not args.quiet)
+    print(checkpoint_table(trained))
     world = ODEWorld.load(Path(checkpoint) / "world")
     state_dim = int(world.backbone.tokens[1]) if world.backbone.tokens[0] == 1 else 16
     result = bench_replan(
@@ -117,6 +128,7 @@ def _bench_replan(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     loop = run(task, "planner", episodes=2 if quick else 5, checkpoint=checkpoint, progress=not args.quiet)
+    result["checkpoint"] = trained
     result["realtime_factor"] = loop["realtime_factor"]
     result["closed_loop"] = {k: v for k, v in loop.items() if k != "episodes_detail"}
     print(f"closed loop ({loop['obs']} planner, {loop['task']}): real-time factor {loop['realtime_factor']:.2f}, "
@@ -202,3 +214,18 @@ def _check_row(check: dict[str, Any]) -> list[str]:
     ours = _pm({"mean": check["better_mean"], "std": check["better_std"]})
     theirs = _pm({"mean": check["worse_mean"], "std": check["worse_std"]})
     return [*row, ours, theirs, verdict]
+
+
+def checkpoint_table(result: dict[str, Any]) -> str:
+    """One row per head and batch size: plan stages p50, p99, the share outside the networks,
+    replans per second; and step as the closed loop calls it (batch 1)."""
+    rows = []
+    for head, r in result["heads"].items():
+        for row in r["plan"]:
+            step = f"{r['step_ms_p50']:.3g} / {r['step_ms_p99']:.3g}" if row["batch"] == 1 else ""
+            rows.append([head, row["batch"], row["encode_ms_p50"], row["integrate_ms_p50"],
+                         row["inverse_dynamics_ms_p50"], row["total_ms_p50"], row["total_ms_p99"],
+                         f"{row['outside_networks_share']:.0%}", row["replans_per_s"], step])  # fmt: skip
+    header = ["head", "batch", "encode ms", "integrate ms", "head ms", "plan p50 ms", "plan p99 ms",
+              "outside networks", "replans/s", "step p50 / p99 ms"]  # fmt: skip
+    return f"{result['checkpoint']} (one thread)\n" + table(rows, header)

@@ -79,3 +79,27 @@ def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
     assert result["checkpoint"].endswith("pusher-state") and result["return_mean"] < 0
     assert result["success_rate"] >= 0.75, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
+
+
+def test_bench_replan_times_every_shipped_head_from_a_real_observation():
+    """The figures themselves belong to ``odeplan bench replan``; here, that every head of the
+    shipped Push checkpoint is timed per stage and batch, and that the numbers are coherent."""
+    from odeplan.bench_replan import bench_checkpoint
+    from sims import registry
+    from sims.core.drivers import shipped_checkpoint
+
+    env = registry.make_env("push", image_size=0)
+    try:
+        observation = env.reset(1000)
+        goal = env.goal.observation()
+    finally:
+        env.close()
+    result = bench_checkpoint(shipped_checkpoint("push"), observation, goal, batches=(1, 8), repeats=8, progress=False)
+    assert set(result["heads"]) == {"bc", "idm-sequential", "idm-velocity"}
+    for head, r in result["heads"].items():
+        assert [row["batch"] for row in r["plan"]] == [1, 8], head
+        for row in r["plan"]:
+            assert row["total_ms_p99"] >= row["total_ms_p50"] > 0
+            assert 0.0 <= row["outside_networks_share"] < 1.0
+            assert row["replans_per_s"] == pytest.approx(1e3 * row["batch"] / row["total_ms_p50"])
+        assert r["step_ms_p99"] >= r["step_ms_p50"] > 0
