@@ -73,18 +73,18 @@ def rk_step(field: Field, z: torch.Tensor, tau: torch.Tensor, h: float, tableau:
     return out
 
 
-def _check(z0: torch.Tensor, taus: torch.Tensor, method: str, step: float) -> None:
+def _check(z0: torch.Tensor, taus: list[float], method: str, step: float, values: bool = True) -> None:
     if method not in METHODS:
         raise UsageError(f"unknown ODE method {method!r}; expected one of {list(METHODS)}")
     if z0.ndim != 2:
         raise UsageError(f"z0 must be (B, D), got shape {tuple(z0.shape)}")
-    if not torch.isfinite(z0).all():
+    if values and not torch.isfinite(z0).all():
         raise UsageError("z0 holds NaN or inf")
-    if taus.ndim != 1 or taus.numel() < 1:
-        raise UsageError(f"taus must be a 1-D grid of normalised times, got shape {tuple(taus.shape)}")
-    if taus.numel() > 1:
-        d = torch.diff(taus)
-        if not ((d > 0).all() or (d < 0).all()):
+    if not taus or any(isinstance(t, list) for t in taus):
+        raise UsageError(f"taus must be a 1-D grid of normalised times, got {taus!r}")
+    if len(taus) > 1:
+        d = [b - a for a, b in itertools.pairwise(taus)]
+        if not (all(x > 0 for x in d) or all(x < 0 for x in d)):
             raise UsageError("taus must be strictly increasing (forward) or strictly decreasing (backward)")
     if not (math.isfinite(step) and step > 0):
         raise UsageError(f"step must be a positive normalised time, got {step}")
@@ -100,6 +100,7 @@ def integrate(
     rtol: float = 1e-5,
     atol: float = 1e-6,
     dense: bool = False,
+    check_values: bool = True,
 ) -> torch.Tensor:
     """z at every τ of ``taus`` starting from z0 at taus[0]: (T, B, D).
 
@@ -107,20 +108,20 @@ def integrate(
     than ``step``; with ``dense`` they step across the whole span instead and
     interpolate the outputs (cubic Hermite), so a fine output grid costs no more
     evaluations than a coarse one. ``dopri5`` adapts its steps to ``rtol``/``atol``.
-    Without ``grad`` the integration runs under ``torch.inference_mode``."""
-    taus = torch.as_tensor(taus, dtype=z0.dtype, device=z0.device)
-    _check(z0, taus, method, step)
+    Without ``grad`` the integration runs under ``torch.inference_mode``. ``check_values``
+    False skips the check of z0 for NaN (a graph being exported cannot branch on its data)."""
+    grid = taus.tolist() if isinstance(taus, torch.Tensor) else [float(t) for t in taus]
+    _check(z0, grid, method, step, check_values)
     context = contextlib.nullcontext() if grad else torch.inference_mode()
     with context:
         if method in ADAPTIVE:
-            return _adaptive(field, z0, taus, method, rtol, atol)
+            return _adaptive(field, z0, torch.tensor(grid, dtype=z0.dtype, device=z0.device), method, rtol, atol)
         tableau = TABLEAUS[method]
         if dense:
-            return _dense(field, z0, taus.tolist(), tableau, step)
+            return _dense(field, z0, grid, tableau, step)
         batch = z0.shape[0]
         out = [z0]
         z = z0
-        grid = taus.tolist()
         for t0, t1 in itertools.pairwise(grid):
             n = max(1, math.ceil(abs(t1 - t0) / step - 1e-9))
             h = (t1 - t0) / n

@@ -209,6 +209,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from odeplan.export import compare_backends, export_planner
+
+    path = export_planner(args.checkpoint, args.mode, args.out)
+    worst = compare_backends(args.checkpoint, args.mode, path, samples=args.check)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB); ONNX Runtime against torch on {args.check} "
+          f"random inputs: largest target difference {worst:.2e}")  # fmt: skip
+    if worst > 1e-4:
+        raise UsageError(f"the exported graph's targets differ from torch's by {worst:.2e} (> 1e-4): not usable")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sims.demo import run_demo
 

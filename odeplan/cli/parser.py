@@ -25,6 +25,7 @@ from odeplan.cli.commands import (
     cmd_collect,
     cmd_demo,
     cmd_eval,
+    cmd_export,
     cmd_predict,
     cmd_run,
     cmd_train,
@@ -251,6 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("export", help="write a checkpoint head's plan as one ONNX graph (runs without torch)")
+    p.add_argument("--checkpoint", required=True, help="folder with world/ and idm-<mode>/ (or bc/)")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity", "bc"), default="velocity")
+    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--check", type=positive_int, default=8,
+                   help="random inputs on which ONNX Runtime must give torch's targets within 1e-4 (8)")  # fmt: skip
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("demo", help="closed-loop episodes on the default task, with a video and a JSON summary")
     p.add_argument("--task", choices=TASK_CHOICES, default="push")
