@@ -180,7 +180,7 @@ def _stack(observation: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarr
 
 
 def time_checkpoint_head(
-    planner: Planner, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
+    planner: Any, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
     batches: tuple[int, ...] = (1, 8, 64), repeats: int = 200,
 ) -> dict[str, Any]:  # fmt: skip
     """A trained planner timed as the closed loop uses it, from the observation dict to targets,
@@ -188,7 +188,7 @@ def time_checkpoint_head(
     its time outside the networks' own forward passes, and ``step`` (one replan per call, as
     when one is due every Δτ) at batch 1."""
     rows = []
-    clock = NetworkClock(_networks(planner))
+    clock = NetworkClock(_networks(planner) if isinstance(planner, Planner) else [])  # ONNX: one graph
     try:
         for batch in batches:
             obs, g = _stack(observation, batch), _stack(goal, batch)
@@ -205,7 +205,7 @@ def time_checkpoint_head(
             row: dict[str, Any] = {"batch": batch}
             for name, v in stages.items():
                 row[f"{name}_ms_p50"], row[f"{name}_ms_p99"] = float(np.median(v)), float(np.percentile(v, 99))
-            row["outside_networks_share"] = float(np.median(outside))
+            row["outside_networks_share"] = float(np.median(outside)) if clock.handles else None
             row["replans_per_s"] = 1e3 * batch / row["total_ms_p50"]
             rows.append(row)
     finally:
@@ -224,10 +224,12 @@ def time_checkpoint_head(
 def bench_checkpoint(
     checkpoint: str | Path, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
     modes: tuple[str, ...] | None = None, batches: tuple[int, ...] = (1, 8, 64), repeats: int = 200,
-    progress: bool = True,
+    progress: bool = True, onnx: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Every head of a trained checkpoint (``idm-<mode>/``, ``bc/``) timed on one thread by
-    ``time_checkpoint_head`` from a real observation and goal of its task."""
+    ``time_checkpoint_head`` from a real observation and goal of its task; with ``onnx``,
+    each head exported and timed again on ONNX Runtime (``odeplan.runtime``, numpy only
+    around the graph), in the same run."""
     from tqdm import tqdm
 
     root = Path(checkpoint)
@@ -243,6 +245,22 @@ def bench_checkpoint(
         for head in tqdm(heads, desc="bench replan (checkpoint)", disable=not progress):
             planner = Planner.load(root / "world", root / head)
             out["heads"][head] = time_checkpoint_head(planner, observation, goal, batches, repeats)
+            if onnx:
+                out["heads"][f"{head} (onnxruntime)"] = _time_onnx(root, head, observation, goal, batches, repeats)
     finally:
         torch.set_num_threads(threads)
     return out
+
+
+def _time_onnx(
+    root: Path, head: str, observation: dict[str, np.ndarray], goal: dict[str, np.ndarray],
+    batches: tuple[int, ...], repeats: int,
+) -> dict[str, Any]:  # fmt: skip
+    import tempfile
+
+    from odeplan.export import export_planner
+    from odeplan.runtime import OnnxPlanner
+
+    with tempfile.TemporaryDirectory(prefix="odeplan-bench-") as folder:
+        path = export_planner(root, head.removeprefix("idm-"), Path(folder) / "plan.onnx")
+        return time_checkpoint_head(OnnxPlanner(path), observation, goal, batches, repeats)

@@ -108,7 +108,8 @@ def _bench_replan(args: argparse.Namespace) -> int:
         goal = env.goal.observation()
     finally:
         env.close()
-    trained = bench_checkpoint(checkpoint, observation, goal, repeats=50 if quick else 300, progress=not args.quiet)
+    trained = bench_checkpoint(checkpoint, observation, goal, repeats=50 if quick else 300, progress=not args.quiet,
+                               onnx=_has_onnx())  # fmt: skip
     print(checkpoint_table(trained))
     world = ODEWorld.load(Path(checkpoint) / "world")
     state_dim = int(world.backbone.tokens[1]) if world.backbone.tokens[0] == 1 else 16
@@ -223,9 +224,17 @@ def checkpoint_table(result: dict[str, Any]) -> str:
     for head, r in result["heads"].items():
         for row in r["plan"]:
             step = f"{r['step_ms_p50']:.3g} / {r['step_ms_p99']:.3g}" if row["batch"] == 1 else ""
-            rows.append([head, row["batch"], row["encode_ms_p50"], row["integrate_ms_p50"],
-                         row["inverse_dynamics_ms_p50"], row["total_ms_p50"], row["total_ms_p99"],
-                         f"{row['outside_networks_share']:.0%}", row["replans_per_s"], step])  # fmt: skip
+            share = row["outside_networks_share"]
+            stages = [row.get(f"{k}_ms_p50", "") for k in ("encode", "integrate", "inverse_dynamics")]
+            rows.append([head, row["batch"], *stages, row["total_ms_p50"], row["total_ms_p99"],
+                         f"{share:.0%}" if share is not None else "", row["replans_per_s"], step])  # fmt: skip
     header = ["head", "batch", "encode ms", "integrate ms", "head ms", "plan p50 ms", "plan p99 ms",
               "outside networks", "replans/s", "step p50 / p99 ms"]  # fmt: skip
     return f"{result['checkpoint']} (one thread)\n" + table(rows, header)
+
+
+def _has_onnx() -> bool:
+    """Whether the ``onnx`` extra is installed (then bench replan also times ONNX Runtime)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxscript", "onnxruntime"))
