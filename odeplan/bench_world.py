@@ -75,6 +75,8 @@ EVERY_THIRD = "odeworld_every_third"
 CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
     "odeworld_inside": ({}, {}, {"inside_share": 0.8}),
     "odeworld_frame_units": ({}, {"velocity_weight": FRAME_UNITS}, {}),
+    "odeworld_lambda_v_0.01": ({}, {"velocity_weight": 0.01}, {}),
+    "odeworld_lambda_v_0.1": ({}, {"velocity_weight": 0.1}, {}),
 }
 SPLITS = ("validation", "test")
 
