@@ -172,7 +172,8 @@ def _pm(entry: dict[str, Any] | None) -> str:
     """mean ± std over seeds ('' when absent)."""
     if not entry:
         return ""
-    return f"{entry['mean']:.4g} ± {entry['std']:.2g}" if entry["std"] else f"{entry['mean']:.4g}"
+    noise = entry["std"] > 1e-9 * abs(entry["mean"])  # seeds that agree to round-off have no spread
+    return f"{entry['mean']:.4g} ± {entry['std']:.2g}" if noise else f"{entry['mean']:.4g}"
 
 
 def world_model_tables(result: dict[str, Any]) -> str:
