@@ -60,7 +60,6 @@ from odeplan.ptflow import LossConfig, sg_derivative
 from odeplan.train import Trainer, sampler_for, size_preset, state_episodes
 from odeplan.world import ODEWorld
 
-FRAME_UNITS = "frame units"  # λ_v = (frame length in τ)²: the paper's λ_v = 1 with ż per frame, not per τ
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "odeworld": ({}, {}),
     "discrete": ({"decoupled": False}, {"objective": "discrete"}),
@@ -71,12 +70,14 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "no_stopgrad": ({}, {"stop_gradient": False}),
 }
 EVERY_THIRD = "odeworld_every_third"
-# PT-Flow with one training change each, measured on the validation episodes (by --variants)
+# PT-Flow with one training change each, measured on the validation episodes (by --variants);
+# "odeworld_tau_units" is the balance before frame units became the default (L_v in dz/dτ)
 CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
+    "odeworld_tau_units": ({}, {"velocity_units": "tau"}, {}),
+    "odeworld_tau_units_inside": ({}, {"velocity_units": "tau"}, {"inside_share": 0.8}),
+    "odeworld_tau_units_lambda_v_0.01": ({}, {"velocity_units": "tau", "velocity_weight": 0.01}, {}),
+    "odeworld_tau_units_lambda_v_0.1": ({}, {"velocity_units": "tau", "velocity_weight": 0.1}, {}),
     "odeworld_inside": ({}, {}, {"inside_share": 0.8}),
-    "odeworld_frame_units": ({}, {"velocity_weight": FRAME_UNITS}, {}),
-    "odeworld_lambda_v_0.01": ({}, {"velocity_weight": 0.01}, {}),
-    "odeworld_lambda_v_0.1": ({}, {"velocity_weight": 0.1}, {}),
 }
 SPLITS = ("validation", "test")
 
@@ -110,8 +111,6 @@ def train_variant(
     preset = size_preset(size)
     config = preset.train_config(seed=seed, lr=lr, inside_share=inside_share)
     sampler = sampler_for(config, train.episodes, train.stamps)
-    if loss_kw.get("velocity_weight") == FRAME_UNITS:
-        loss_kw = {**loss_kw, "velocity_weight": sampler.frame_tau[0] ** 2}
     model = preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0], **model_kw)
     trainer = Trainer(model, LossConfig(**loss_kw), config, backbone, sampler, folder)
     done = folder / "checkpoint" / "config.json"

@@ -337,14 +337,15 @@ def train_world_model(
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float = STD_FLOOR,
-    obs_noise: tuple[tuple[str, float], ...] = (),
+    obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame",
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
     ``state_keys``: the keys a state model reads (any file's own: robomimic, LIBERO);
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
     floor of a state model's normalisation; ``obs_noise`` ((key, std) pairs in each key's
-    units): noise on the state each training sample starts from (state models)."""
+    units): noise on the state each training sample starts from (state models);
+    ``velocity_units``: 'frame' or 'tau', the units of L_v (``LossConfig``)."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
@@ -369,9 +370,11 @@ def train_world_model(
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
     config = preset.train_config(steps, seed=seed, lr=lr)
     sampler = sampler_for(config, train_eps, train_ts, noise)
+    loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
+                      velocity_units=velocity_units)  # fmt: skip
     trainer = Trainer(
         preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0]),
-        LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity),
+        loss,
         config,
         backbone,
         sampler,

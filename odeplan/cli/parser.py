@@ -167,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")
     p.add_argument("--normalise-velocity", action="store_true", help="velocity loss divided by the target's scale")
+    p.add_argument("--velocity-units", choices=("frame", "tau"), default="frame",
+                   help="L_v compares the change of z per frame (frame, the paper's balance) or dz/dτ (tau: the "
+                   "checkpoints shipped before it)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     p.add_argument("--json", default=None)

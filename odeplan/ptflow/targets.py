@@ -54,6 +54,7 @@ class Sample:
     tau: torch.Tensor
     s_ahead: torch.Tensor | None = None  # the state ``ahead`` frames after s_t (held at the end)
     tau_ahead: torch.Tensor | None = None
+    frame_tau: torch.Tensor | None = None  # (B,): the length in τ of a frame of each sample's episode
 
 
 class TargetSampler:
@@ -105,7 +106,7 @@ class TargetSampler:
         """``episodes`` episodes drawn with replacement, ``windows`` samples each; with
         ``ahead`` > 0 also the state that many frames after s_t (``draw_ahead``: a number of
         frames drawn per sample from 1…ahead)."""
-        s0, st, sd, goal, tau, sa, ta = [], [], [], [], [], [], []
+        s0, st, sd, goal, tau, sa, ta, ft = [], [], [], [], [], [], [], []
         for e in rng.integers(0, len(self.episodes), episodes):
             states, taus, dtau = self.episodes[e], self.taus[e], self.frame_tau[e]
             t = states.shape[0]
@@ -120,6 +121,7 @@ class TargetSampler:
             st.append(states[held])
             sd.append(sg_derivative(states, i) / dtau)
             goal.append(np.repeat(states[-1:], self.windows, axis=0))
+            ft.append(np.full(self.windows, dtau))
             tau.append(taus[held] - taus[i0] + (i - held) * dtau)
             if ahead:
                 j = i + (rng.integers(1, ahead + 1, self.windows) if draw_ahead else ahead)
@@ -129,6 +131,10 @@ class TargetSampler:
         if self.input_noise is not None:  # drawn last, so the same rng gives the same samples with or without
             start = np.concatenate(s0)
             s0 = [start + rng.normal(0.0, 1.0, start.shape).astype(np.float32) * self.input_noise]
-        batch = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (s0, st, sd, goal, tau)]
-        extra = [torch.from_numpy(np.concatenate(x).astype(np.float32)) for x in (sa, ta)] if ahead else [None, None]
-        return Sample(*batch, *extra)
+
+        def tensor(parts: list[np.ndarray]) -> torch.Tensor:
+            return torch.from_numpy(np.concatenate(parts).astype(np.float32))
+
+        return Sample(tensor(s0), tensor(st), tensor(sd), tensor(goal), tensor(tau),
+                      s_ahead=tensor(sa) if ahead else None, tau_ahead=tensor(ta) if ahead else None,
+                      frame_tau=tensor(ft))  # fmt: skip

@@ -84,7 +84,8 @@ def test_jvp_target_equals_the_derivative_of_the_encoder_along_the_data_path():
 
 def batch_for(model: PTFlow, b: int = 4) -> Sample:
     n, c = model.config.tokens
-    return Sample(torch.randn(b, n, c), torch.randn(b, n, c), torch.randn(b, n, c), torch.randn(b, n, c), torch.rand(b))
+    x = [torch.randn(b, n, c) for _ in range(4)]
+    return Sample(*x, torch.rand(b), frame_tau=torch.full((b,), 0.02))
 
 
 @pytest.mark.parametrize("jvp", ["autograd", "finite_difference"])
@@ -114,7 +115,7 @@ def test_normalised_velocity_loss_is_the_unexplained_share_of_the_target():
     batch = batch_for(model)
     plain, scaled = [], []
     for speed in (1.0, 10.0):
-        fast = Sample(batch.s_0, batch.s_t, speed * batch.s_dot, batch.goal, batch.tau)
+        fast = Sample(batch.s_0, batch.s_t, speed * batch.s_dot, batch.goal, batch.tau, frame_tau=batch.frame_tau)
         plain.append(ptflow_loss(model, fast, LossConfig(rec_weight=0.0))[1]["velocity"])
         scaled.append(ptflow_loss(model, fast, LossConfig(rec_weight=0.0, normalise_velocity=True))[1]["velocity"])
     assert scaled == pytest.approx([1.0, 1.0], rel=1e-5)
@@ -137,6 +138,10 @@ def test_bad_inputs_raise_typed_errors():
     batch = batch_for(model)
     with pytest.raises(UsageError, match=r"s_t must be feature tokens \(B, 3, 5\), got shape \(4, 3, 4\)"):
         ptflow_loss(model, Sample(batch.s_0, batch.s_t[..., :4], batch.s_dot, batch.goal, batch.tau), LossConfig())
+    with pytest.raises(UsageError, match="frame length"):
+        ptflow_loss(model, Sample(batch.s_0, batch.s_t, batch.s_dot, batch.goal, batch.tau), LossConfig())
+    with pytest.raises(UsageError, match="velocity_units"):
+        LossConfig(velocity_units="seconds")
     bad = batch.s_0.clone()
     bad[0, 0, 0] = float("nan")
     with pytest.raises(UsageError, match="s_0 holds NaN"):
@@ -179,7 +184,8 @@ def test_drawn_look_ahead_spans_one_to_ahead_frames():
 
 def ahead_batch(model: PTFlow, b: int = 4) -> Sample:
     base = batch_for(model, b)
-    return Sample(base.s_0, base.s_t, base.s_dot, base.goal, base.tau, torch.randn_like(base.s_t), base.tau + 0.04)
+    return Sample(base.s_0, base.s_t, base.s_dot, base.goal, base.tau, torch.randn_like(base.s_t), base.tau + 0.04,
+                  base.frame_tau)  # fmt: skip
 
 
 def test_the_papers_consistency_loss_trains_only_the_decoded_prediction():
@@ -237,3 +243,21 @@ def test_encoder_gradient_shares_measure_each_term():
     half = encoder_gradient_shares(model, batch, LossConfig(velocity_weight=0.5))
     assert half["grad_velocity_encoder"] == pytest.approx(0.5 * shares["grad_velocity_encoder"], rel=1e-4)
     assert encoder_gradient_shares(model, batch, LossConfig(rec_weight=0.0))["grad_rec_encoder"] == 0.0
+
+
+def test_frame_units_weigh_the_velocity_loss_by_the_square_of_each_samples_frame():
+    """L_v in frame units is the τ-unit loss times Δτ², sample by sample: a file at another
+    frame rate weighs its samples by its own frame length."""
+    model = small_model()
+    batch = batch_for(model, 6)
+    tau_units = ptflow_loss(model, batch, LossConfig(rec_weight=0.0, velocity_units="tau"))[1]["velocity"]
+    frame = ptflow_loss(model, batch, LossConfig(rec_weight=0.0))[1]["velocity"]
+    assert frame == pytest.approx(0.02**2 * tau_units, rel=1e-5)
+    mixed = Sample(batch.s_0, batch.s_t, batch.s_dot, batch.goal, batch.tau,
+                   frame_tau=torch.tensor([0.02, 0.02, 0.02, 0.06, 0.06, 0.06]))  # fmt: skip
+    first, second = (Sample(*(getattr(mixed, f)[sl] for f in ("s_0", "s_t", "s_dot", "goal", "tau")),
+                            frame_tau=mixed.frame_tau[sl]) for sl in (slice(0, 3), slice(3, 6)))  # fmt: skip
+    parts = [ptflow_loss(model, x, LossConfig(rec_weight=0.0, velocity_units="tau"))[1]["velocity"]
+             for x in (first, second)]  # fmt: skip
+    whole = ptflow_loss(model, mixed, LossConfig(rec_weight=0.0))[1]["velocity"]
+    assert whole == pytest.approx((0.02**2 * parts[0] + 0.06**2 * parts[1]) / 2, rel=1e-5)
