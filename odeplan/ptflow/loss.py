@@ -51,7 +51,9 @@ class LossConfig:
     weigh the two terms as the paper does. 'tau': dz/dτ itself, 1/Δτ (50 at 20 Hz over 2.5 s)
     times larger, so L_v is 2500 times heavier. On 400 Push episodes (validation, 2 seeds)
     'tau' sent L_v 180–550 times the gradient of L_rec into f_dyn, and frame units cut the
-    64-frame error from 0.083–0.094 to 0.034–0.041 and the reconstruction 15–30 times."""
+    64-frame error from 0.083–0.094 to 0.034–0.041 and the reconstruction 15–30 times. On
+    400 PickPlace episodes (one seed) they were 2.6 times better at 16 frames but 2.5 times
+    worse at 64 (see the README)."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
