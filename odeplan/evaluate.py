@@ -49,14 +49,14 @@ def prediction_errors(
     out: dict[str, list[float]] = {}
     kmax = max(horizons)
 
-    def score(tag: str, pred: np.ndarray, states: np.ndarray, anchors: np.ndarray, truth: np.ndarray) -> None:
-        k = int(tag.split("_")[0])
+    def score(k: int, held: bool, pred: np.ndarray, states: np.ndarray, anchors: np.ndarray, truth: np.ndarray) -> None:
+        tag = f"{k}_all" if held else str(k)
         linear = states[anchors] + k * (states[anchors] - states[anchors - 1])
         guesses = {"model": pred, "copy": states[anchors], "linear": linear, "goal": states[-1:]}
         for name, guess in guesses.items():
             guess = np.broadcast_to(guess, truth.shape)
             out.setdefault(f"{name}_{tag}", []).extend(_sq_error(guess, truth))
-            if tag.endswith("all"):
+            if held:
                 continue
             for group, dims in (groups or {}).items():
                 out.setdefault(f"{name}_{tag}/{group}", []).extend(_sq_error(guess, truth, dims))
@@ -71,16 +71,15 @@ def prediction_errors(
         for k in horizons:
             ends = anchors + k
             out.setdefault(f"past_end_share_{k}", []).extend((ends > t - 1).astype(float).tolist())
-            score(f"{k}_all", pred[k], states, anchors, states[np.minimum(ends, t - 1)])
+            score(k, True, pred[k], states, anchors, states[np.minimum(ends, t - 1)])
             if t - k < 2:
                 continue  # the episode is too short for this horizon
             inside = rng.integers(1, t - k, anchors_per_episode)
             grid = torch.arange(k + 1, dtype=torch.float32) * frame_tau
             ahead = world.predict(torch.from_numpy(states[inside]), goal.expand(len(inside), -1, -1), grid)[-1]
-            score(str(k), ahead.numpy(), states, inside, states[inside + k])
+            score(k, False, ahead.numpy(), states, inside, states[inside + k])
             out.setdefault(f"samples_{k}", []).append(float(len(inside)))
-    result = {k: float(np.sum(v) if k.startswith("samples") else np.mean(v)) for k, v in out.items()}
-    return result
+    return {k: float(np.sum(v) if k.startswith("samples") else np.mean(v)) for k, v in out.items()}
 
 
 def reconstruction_error(world: ODEWorld, episodes: list[np.ndarray], max_offset: int = 50, seed: int = 0) -> float:
