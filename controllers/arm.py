@@ -145,6 +145,8 @@ class Arm:
         self._dofs = slice(int(self.dof_idx[0]), int(self.dof_idx[-1]) + 1)
         self._qpos = slice(int(self.qpos_idx[0]), int(self.qpos_idx[-1]) + 1)
         self._mass = np.zeros((m.nv, m.nv))
+        self._views: tuple[np.ndarray, ...] = ()
+        self._views_of: mujoco.MjData | None = None
 
     @property
     def n(self) -> int:
@@ -152,29 +154,40 @@ class Arm:
 
     def read_state(self, data: mujoco.MjData) -> ArmState:
         """The ArmState of ``data``; call after ``mj_step1`` or ``mj_forward``."""
+        views = self._views if self._views_of is data else self._bind(data)
+        qpos, qvel, bias, passive, constraint, applied, xfrc, full_qpos, full_qvel = views
         mujoco.mj_fullM(self.model, data, self._mass)
         if self._contiguous:
             s = self._dofs
             mass = self._mass[s, s].copy()
-            b = data.qfrc_bias[s] - data.qfrc_passive[s]
-            q, qd = data.qpos[self._qpos].copy(), data.qvel[s].copy()
-            external = data.qfrc_constraint[s] + data.qfrc_applied[s]
+            q, qd = qpos.copy(), qvel.copy()
         else:
-            ix = np.ix_(self.dof_idx, self.dof_idx)
-            mass, b = self._mass[ix], data.qfrc_bias[self.dof_idx] - data.qfrc_passive[self.dof_idx]
-            q, qd = data.qpos[self.qpos_idx], data.qvel[self.dof_idx]
-            external = data.qfrc_constraint[self.dof_idx] + data.qfrc_applied[self.dof_idx]
-        if data.xfrc_applied.any():  # a force on a body (someone pushing the arm): in joint space too
+            mass = self._mass[np.ix_(self.dof_idx, self.dof_idx)]
+            q, qd = qpos[self.qpos_idx], qvel[self.dof_idx]
+            bias, passive = bias[self.dof_idx], passive[self.dof_idx]
+            constraint, applied = constraint[self.dof_idx], applied[self.dof_idx]
+        b = bias - passive
+        external = constraint + applied
+        if xfrc.any():  # a force on a body (someone pushing the arm): in joint space too
             external = external + self._applied_forces(data)
         g = gv = 0.0
         if self.gripper is not None:
-            qpos, qvel = data.qpos, data.qvel
-            g = gv = 0.0
             for i in self._gripper_qpos:
-                g += float(qpos[i])
+                g += float(full_qpos[i])
             for i in self._gripper_dofs:
-                gv += float(qvel[i])
+                gv += float(full_qvel[i])
         return ArmState(q=q, qd=qd, mass_matrix=mass, bias=b, gripper=g, gripper_vel=gv, external=external)
+
+    def _bind(self, data: mujoco.MjData) -> tuple[np.ndarray, ...]:
+        """Views of ``data``'s arrays that ``read_state`` reads, made once per ``MjData``: its
+        buffers never move, and taking a view costs about as much as the arithmetic on it."""
+        s, p = (self._dofs, self._qpos) if self._contiguous else (slice(None), slice(None))
+        self._views = (
+            data.qpos[p], data.qvel[s], data.qfrc_bias[s], data.qfrc_passive[s], data.qfrc_constraint[s],
+            data.qfrc_applied[s], data.xfrc_applied, data.qpos, data.qvel,
+        )  # fmt: skip
+        self._views_of = data
+        return self._views
 
     def _applied_forces(self, data: mujoco.MjData) -> np.ndarray:
         """The joint torques (n,) of the Cartesian forces and torques applied to bodies

@@ -161,6 +161,8 @@ class QPTracker:
         self.solver = solver or make_solver(config.solver)
         self._q_lo = arm.q_min + config.position_margin
         self._q_hi = arm.q_max - config.position_margin
+        self._guard_lo, self._guard_hi = arm.q_min + config.limit_guard, arm.q_max - config.limit_guard
+        self._inv_tau = 1.0 / arm.tau_max
         # The default problem on direct OSQP runs through the in-place kernel; a
         # custom task or limit list, or any other back-end, uses ``build``.
         self._fused: FusedOsqpTracking | None = None
@@ -208,23 +210,27 @@ class QPTracker:
         joint's external torque is below ``contact_yield[0]`` of its torque limit, 0 from
         ``contact_yield[1]`` on (the arm stops pressing into what it touches)."""
         ext = state.external
-        if ext is None or self.config.contact_yield is None or not is_finite(ext):
+        if ext is None or self.config.contact_yield is None:
             return 1.0
         start, full = self.config.contact_yield
-        load = float(np.max(np.abs(ext) / self.arm.tau_max))
-        return min(max((full - load) / (full - start), 0.0), 1.0)
+        load = float((np.abs(ext) * self._inv_tau).max())
+        if load <= start or not math.isfinite(load):  # unloaded, or no usable measurement
+            return 1.0
+        return max((full - load) / (full - start), 0.0)
 
     def guarded(self, state: ArmState) -> ArmState:
         """``state`` with the external push toward a nearby joint range counted in the bias, so
-        the motor cancels it (up to 80 % of its torque limit); the state itself when none."""
+        the motor cancels it (up to 80 % of its torque limit); the state itself when none.
+        A non-finite measurement counts for nothing."""
         ext = state.external
-        if ext is None or not is_finite(ext):
+        if ext is None:
             return state
-        guard = self.config.limit_guard
-        near_hi = (self.arm.q_max - state.q < guard) & (ext > 0)
-        near_lo = (state.q - self.arm.q_min < guard) & (ext < 0)
-        mask = near_hi | near_lo
-        if not mask.any():
+        q = state.q
+        near_hi, near_lo = q > self._guard_hi, q < self._guard_lo
+        if not (near_hi | near_lo).any():  # the usual case: every joint clear of its range
+            return state
+        mask = (near_hi & (ext > 0)) | (near_lo & (ext < 0))
+        if not mask.any() or not is_finite(ext):
             return state
         cap = 0.8 * self.arm.tau_max
         push = np.where(mask, np.clip(ext, -cap, cap), 0.0)

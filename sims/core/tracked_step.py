@@ -12,7 +12,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import mujoco
-import numpy as np
 
 from controllers import Command, ControllerError, QPTracker, TrackingTarget
 
@@ -61,6 +60,6 @@ class TrackedStep:
         if self.keep_solve_times:
             stats.solve_us.append(cmd.solve_time * 1e6)
         q = state.q
-        if np.any(q < self.q_lo) or np.any(q > self.q_hi):
+        if ((q < self.q_lo) | (q > self.q_hi)).any():
             stats.limit_violations += 1
         return cmd
