@@ -9,16 +9,22 @@ with e_p the position error [m] and e_r the orientation error as a rotation
 vector [rad], both in the world frame; J_p, J_r the site Jacobians; q_n a
 nominal posture that resolves the redundancy. The result q + Δq is a joint
 target for ``QPTracker``.
+
+The cost is a sum of least squares with λ > 0, so its unconstrained minimiser is one 7×7
+linear solve. When that step already lies within the bounds it is the QP's exact optimum,
+and the solver is not called (``IKConfig.unconstrained_shortcut``; the scripted experts'
+steps almost always are). Otherwise the QP goes to the solver as built by ``build``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from controllers.arm import Arm
+from controllers.arm import Arm, is_finite
 from controllers.exceptions import ConfigError, InputError
 from controllers.problem import Bounds, Objective, QPProblem, stack
 from controllers.solvers import Solver, make_solver
@@ -35,7 +41,9 @@ class PoseTarget:
 @dataclass(frozen=True)
 class IKConfig:
     """dt [s]: time the step covers (bounds |Δq| by v_max dt); gain in (0, 1]: share of
-    the error removed per step; weights of position, orientation, posture and damping."""
+    the error removed per step; weights of position, orientation, posture and damping;
+    unconstrained_shortcut: take the unconstrained minimiser without the solver when it meets
+    the bounds (it is then the exact optimum)."""
 
     dt: float = 0.05
     gain: float = 1.0
@@ -45,6 +53,7 @@ class IKConfig:
     damping: float = 1e-5
     position_margin: float = 0.05
     solver: str = "osqp"
+    unconstrained_shortcut: bool = True
 
     def __post_init__(self) -> None:
         if not (0 < self.dt <= 1):
@@ -91,6 +100,7 @@ class DiffIK:
         self.data = mujoco.MjData(arm.model)
         self._jacp = np.zeros((3, arm.model.nv))
         self._jacr = np.zeros((3, arm.model.nv))
+        self._eye = np.eye(arm.n)
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Site position (3,), quaternion (4,), and Jacobians J_p, J_r (3, n) at q."""
@@ -104,41 +114,87 @@ class DiffIK:
         idx = self.arm.dof_idx
         return d.site_xpos[self.arm.site_id].copy(), quat, self._jacp[:, idx].copy(), self._jacr[:, idx].copy()
 
-    def build(self, q: np.ndarray, target: PoseTarget, posture: np.ndarray | None = None) -> QPProblem:
-        """The QP of one IK step at q, without solving it."""
-        c, arm, n = self.config, self.arm, self.arm.n
-        pos, quat, jp, jr = self.forward(q)
-        objectives = [_least_squares(jp, c.gain * (target.position - pos), c.position_weight)]
-        if target.quat is not None and c.orientation_weight > 0:
-            objectives.append(_least_squares(jr, c.gain * orientation_error(target.quat, quat), c.orientation_weight))
+    def errors(self, target: PoseTarget, fk: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray | None]:
+        """Position error (3,) [m] and orientation error (3,) [rad] (None without a target
+        orientation) of the pose ``fk`` = ``forward(q)``."""
+        rot = None if target.quat is None else orientation_error(target.quat, fk[1])
+        return target.position - fk[0], rot
+
+    def terms(
+        self, q: np.ndarray, errors: tuple[np.ndarray, np.ndarray | None], posture: np.ndarray | None,
+        fk: tuple[np.ndarray, ...],
+    ) -> list[tuple[np.ndarray, np.ndarray, float]]:  # fmt: skip
+        """The least-squares terms (J, e, w) of the cost at q, ``fk`` being ``forward(q)``."""
+        c = self.config
+        (e_p, e_r), (_, _, jp, jr) = errors, fk
+        terms = [(jp, c.gain * e_p, c.position_weight)]
+        if e_r is not None and c.orientation_weight > 0:
+            terms.append((jr, c.gain * e_r, c.orientation_weight))
         if posture is not None and c.posture_weight > 0:
-            objectives.append(_least_squares(np.eye(n), posture - q, c.posture_weight))
-        objectives.append(Objective(2.0 * c.damping * np.eye(n), np.zeros(n)))
+            terms.append((self._eye, posture - q, c.posture_weight))
+        return terms
+
+    def step_bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """lo ≤ Δq ≤ hi: the joint ranges less the margin, and |Δq| ≤ v_max dt."""
+        c, arm = self.config, self.arm
         step = arm.velocity_limits * c.dt
         lo = np.minimum(np.maximum(arm.q_min + c.position_margin - q, -step), 0.0)
         hi = np.maximum(np.minimum(arm.q_max - c.position_margin - q, step), 0.0)
+        return lo, hi
+
+    def build(self, q: np.ndarray, target: PoseTarget, posture: np.ndarray | None = None) -> QPProblem:
+        """The QP of one IK step at q, without solving it."""
+        fk = self.forward(q)
+        return self._problem(self.terms(q, self.errors(target, fk), posture, fk), *self.step_bounds(q))
+
+    def _problem(self, terms: list[tuple[np.ndarray, np.ndarray, float]], lo: np.ndarray, hi: np.ndarray) -> QPProblem:
+        n = self.arm.n
+        objectives = [_least_squares(J, e, w) for J, e, w in terms]
+        objectives.append(Objective(2.0 * self.config.damping * self._eye, np.zeros(n)))
         return stack(n, objectives, [Bounds(lo, hi, "ik_limits")])
+
+    def unconstrained(self, terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray | None:
+        """argmin Σ w ‖J Δq − e‖² + λ ‖Δq‖², or None where the normal equations are singular
+        (λ = 0 without a posture term) or the step is not finite."""
+        hessian = self.config.damping * self._eye
+        gradient = np.zeros(self.arm.n)
+        for J, e, w in terms:
+            hessian += w * (J.T @ J)
+            gradient += w * (J.T @ e)
+        try:
+            x = np.linalg.solve(hessian, gradient)
+        except np.linalg.LinAlgError:
+            return None
+        return x if is_finite(x) else None
 
     def solve(self, q: np.ndarray, target: PoseTarget, posture: np.ndarray | None = None) -> IKResult:
         """One IK step from joint positions q (n,) toward ``target``."""
         q = np.asarray(q, dtype=float)
         n = self.arm.n
-        if q.shape != (n,) or not np.all(np.isfinite(q)):
+        if q.shape != (n,) or not is_finite(q):
             raise InputError(f"q must be {n} finite joint positions, got {q}")
         position = np.asarray(target.position, dtype=float)
-        if position.shape != (3,) or not np.all(np.isfinite(position)):
+        if position.shape != (3,) or not is_finite(position):
             raise InputError(f"target position must be 3 finite numbers [m], got {target.position}")
         if target.quat is not None:
             quat = np.asarray(target.quat, dtype=float)
-            if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            norm = float(np.linalg.norm(quat)) if quat.shape == (4,) else 0.0
+            if not (math.isfinite(norm) and norm >= 1e-9):
                 raise InputError(f"target quat must be 4 finite numbers (w, x, y, z), got {target.quat}")
-            target = PoseTarget(position, quat / np.linalg.norm(quat))
+            target = PoseTarget(position, quat / norm)
         else:
             target = PoseTarget(position)
-        pos, quat, _, _ = self.forward(q)
-        pos_err = float(np.linalg.norm(target.position - pos))
-        rot_err = 0.0 if target.quat is None else float(np.linalg.norm(orientation_error(target.quat, quat)))
-        solution = self.solver.solve(self.build(q, target, posture))
+        fk = self.forward(q)
+        errors = self.errors(target, fk)
+        terms = self.terms(q, errors, posture, fk)
+        pos_err = float(np.linalg.norm(errors[0]))
+        rot_err = 0.0 if errors[1] is None else float(np.linalg.norm(errors[1]))
+        lo, hi = self.step_bounds(q)
+        if self.config.unconstrained_shortcut:
+            x = self.unconstrained(terms)
+            if x is not None and bool(((x >= lo) & (x <= hi)).all()):
+                return IKResult(q + x, pos_err, rot_err, "solved (unconstrained)")
+        solution = self.solver.solve(self._problem(terms, lo, hi))
         if not solution.success:
             self.solver.reset()
             return IKResult(q.copy(), pos_err, rot_err, solution.status)

@@ -29,7 +29,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ]
         print(table(rows, ["backend", "median µs", "p99 µs", "violations", "tracking error rad"]))
         print(
-            f"default (osqp direct): unconstrained minimiser taken in {result['unconstrained_fraction']:.0%} of steps"
+            f"default (osqp direct): unconstrained minimiser taken in {result['unconstrained_fraction']:.0%} of steps;"
+            f" diffik in {result['backends']['diffik']['unconstrained_fraction']:.0%}"
         )
     elif args.what == "sim":
         result = bench.bench_sim(args.task, seconds=args.seconds, progress=not args.quiet)

@@ -112,7 +112,8 @@ def bench_tracker(steps: int = 2000, repeats: int = 3, progress: bool = True) ->
     mink = _bench_mink(env, q_ref, repeats) if importlib.util.find_spec("mink") else None
     if mink is not None:
         results["mink"] = mink
-    results["diffik"] = _bench_diffik(env, q_ref)
+    results["diffik"] = _bench_diffik(env, q_ref, shortcut=True)
+    results["diffik_no_shortcut"] = _bench_diffik(env, q_ref, shortcut=False)
     env.close()
     default = results["osqp"]
     return {
@@ -140,20 +141,28 @@ def _site_poses(env: PandaEnv, q_ref: np.ndarray) -> list[tuple[np.ndarray, np.n
     return poses
 
 
-def _bench_diffik(env: PandaEnv, q_ref: np.ndarray) -> dict[str, float]:
-    """One differential-IK QP step of the task-space front-end toward each pose of the sequence."""
+def _bench_diffik(env: PandaEnv, q_ref: np.ndarray, shortcut: bool) -> dict[str, float]:
+    """One differential-IK QP step of the task-space front-end toward each pose of the sequence,
+    with the unconstrained shortcut (the default) or always through the solver."""
     from controllers import DiffIK, IKConfig, PoseTarget
 
-    ik = DiffIK(env.arm, IKConfig(dt=scene.PHYSICS_DT))
+    ik = DiffIK(env.arm, IKConfig(dt=scene.PHYSICS_DT, unconstrained_shortcut=shortcut))
     poses = _site_poses(env, q_ref)
     q = q_ref[0].copy()
     times = []
+    unconstrained = 0
     for pos, quat in poses:
         start = time.perf_counter()
-        q = ik.solve(q, PoseTarget(pos, quat), posture=HOME).q
+        result = ik.solve(q, PoseTarget(pos, quat), posture=HOME)
         times.append(time.perf_counter() - start)
+        q = result.q
+        unconstrained += result.status == "solved (unconstrained)"
     us = np.array(times) * 1e6
-    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99))}
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "unconstrained_fraction": unconstrained / len(poses),
+    }
 
 
 def _bench_mink(env: PandaEnv, q_ref: np.ndarray, repeats: int) -> dict[str, float]:
