@@ -102,6 +102,10 @@ class DiffIK:
         self._jacr = np.zeros((3, arm.model.nv))
         self._eye = np.eye(arm.n)
 
+    def reset(self) -> None:
+        """Forget the solver's warm start, so that the next steps depend on their inputs alone."""
+        self.solver.reset()
+
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Site position (3,), quaternion (4,), and Jacobians J_p, J_r (3, n) at q."""
         d, m = self.data, self.arm.model

@@ -187,6 +187,7 @@ class PandaEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         pose = self.task.apply_goal(self.model, goal)
         target = PoseTarget(pose.position, down_with_yaw(pose.yaw))
         q = HOME.copy()
+        self._ik.reset()  # the goal depends on this episode alone, not on the goals before it
         for _ in range(60):
             result = self._ik.solve(q, target, posture=HOME)
             q = result.q

@@ -2,9 +2,9 @@
 
 The unstable model is the one a user makes with run-time domain randomisation done wrong:
 the Push block's mass and inertia tripled and its friction halved through ``model``
-without ``mj_setConst``. MuJoCo then warns (bad QACC), resets ``data`` and sets ``data.time``
-back to 0 about a second or two into an episode; a loop that ends on ``data.time`` alone
-would never end.
+without ``mj_setConst``. MuJoCo then warns (bad QACC or QVEL, whichever blows up first),
+resets ``data`` and sets ``data.time`` back to 0 about a second or two into an episode; a
+loop that ends on ``data.time`` alone would never end.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def test_the_expert_episode_ends_as_a_diverged_fault_within_the_cap(unstable_pus
     env = unstable_push
     results = [run_episode(env, ExpertDriver(env), seed) for seed in (1000, 1001)]
     for r in results:
-        assert r.diverged is not None and "BADQACC" in r.diverged
+        assert r.diverged is not None and ("BADQACC" in r.diverged or "BADQVEL" in r.diverged)
         assert not r.success and r.faults >= 1 and r.fault_messages[0].startswith("diverged")
         assert r.control_steps <= env.max_control_steps
         assert 0.5 < r.duration < env.env.episode_seconds  # the last good time, not MuJoCo's reset 0

@@ -52,6 +52,7 @@ class Expert(ABC):
         self.timer = 0
 
     def reset(self, obs: dict[str, np.ndarray]) -> None:
+        self.ik.reset()
         self.q_cmd = obs["joint_states"].copy()
         self.p_cmd = obs["ee_pos"].copy()
         self.yaw_cmd = 0.0
