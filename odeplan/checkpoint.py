@@ -13,7 +13,9 @@ checkpoint half written.
 
 from __future__ import annotations
 
+import csv
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -126,3 +128,21 @@ def restore_optimizer(
             _, index, key = name.split(".", 2)
             state.setdefault(int(index), {})[key] = value
     optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def truncate_log(path: Path, step: int) -> None:
+    """Drop the rows of ``path`` past ``step`` (atomically), so a run resumed from a checkpoint
+    older than its last log rows (a hard kill in between) does not log those steps twice."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if len(rows) < 2:
+        return
+    kept = [rows[0]] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
+    if len(kept) == len(rows):
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        csv.writer(f).writerows(kept)
+    os.replace(tmp, path)

@@ -11,14 +11,13 @@ the behaviour-cloning baseline that does without the world model):
 - ``velocity``: v_θ(z_t, 0; z_t, c), the field at the current state;
 - ``bc``: no world model: the observation's and the goal's feature tokens.
 
-By default the plan-reading modes also see the observation's and the goal's
-feature tokens, the behaviour-cloning head's whole input, so that a planner and its
-baseline differ by the plan alone. The network is an MLP on the concatenated inputs; its labels are the recorded
-targets at the grid's times (held after the episode's end), joint targets taken
-relative to the current joint positions, all standardised on the training set.
-It is trained with the world model frozen, on the plans the world model itself
-makes from every frame of the demonstrations, so it learns to read the plans it
-will be given in closed loop.
+By default the plan-reading modes also see the observation's and the goal's feature tokens,
+the behaviour-cloning head's whole input, so that a planner and its baseline differ by the
+plan alone. The network is an MLP on the concatenated inputs; its labels are the recorded
+targets at the grid's times (held after the episode's end), joint targets taken relative to
+the current joint positions, all standardised on the training set. It is trained with the
+world model frozen, on the plans the world model itself makes from every frame of the
+demonstrations, so it learns to read the plans it will be given in closed loop.
 """
 
 from __future__ import annotations
@@ -37,6 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from odeplan import checkpoint
+from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
 from odeplan.world import ODEWorld
 
@@ -138,8 +138,10 @@ class IDMTrainConfig:
     # (relative ones measured from the noisy joint positions the head will see).
     obs_noise: tuple[tuple[str, float], ...] = ()
     obs_noise_copies: int = 0
+    device: str = "cpu"  # where the head trains and the frozen world model makes its features
 
     def __post_init__(self) -> None:
+        resolve_device(self.device)
         if self.steps < 10 or self.batch < 1 or self.lr <= 0 or self.proprio_noise < 0:
             raise UsageError(
                 f"steps must be ≥ 10 and batch ≥ 1, lr positive, proprio_noise ≥ 0; got steps {self.steps}, "
@@ -231,15 +233,15 @@ def plan_features(
     with torch.inference_mode():
         if config.mode == "bc":
             feats = torch.cat([s.flatten(1), goal.flatten(1)], dim=1)
-            return feats, torch.empty(s.shape[0], 0, 1, 1)
+            return feats, torch.empty(s.shape[0], 0, 1, 1, device=s.device)
         if config.mode == "velocity":
             z_0 = model.encode(s, s)
             c = model.encode_goal(goal, s)
-            zero = torch.zeros(s.shape[0])
+            tau = torch.full((s.shape[0],), float(shift), device=s.device)
             z = z_0
             if shift > 0:
                 z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1]
-            v = model.velocity(z, zero + shift, z_0, c)
+            v = model.velocity(z, tau, z_0, c, model.velocity.kept_modulation(tau))
             return with_observation(torch.cat([z.flatten(1), v.flatten(1)], dim=1)), z.unsqueeze(1)
         taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
         points = [0.0, shift, *(shift + taus)] if shift > 0 else [0.0, *taus]
@@ -290,7 +292,7 @@ def build_dataset(
             s = world.tokens(obs)
             feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
             p = proprio(obs, config.proprio_keys)
-            xs.append(np.concatenate([feats.numpy(), p], axis=1))
+            xs.append(np.concatenate([feats.cpu().numpy(), p], axis=1))
             ps.append(p)
             ref = layout.reference(obs)
             ys.append(labels(episode.actions, episode.timestamps, ref, config.taus * world.horizon_s))
@@ -312,6 +314,8 @@ def train_idm(
     """Train a head on ``data`` with ``world`` frozen; writes ``<out>/checkpoint`` and ``<out>/log.csv``."""
     out = Path(out)
     world.method, world.step = config.method, config.step
+    device = resolve_device(train.device)
+    world.to(device)
     dataset = build_dataset(world, config, data, progress, train)
     x, y = torch.from_numpy(dataset["x"]), torch.from_numpy(dataset["y"])
     n_proprio = dataset["proprio"].shape[1]
@@ -324,16 +328,18 @@ def train_idm(
         "proprio_std": np.maximum(dataset["proprio"].std(0), 1e-3),
     }
     torch.manual_seed(train.seed)
-    net = InverseDynamics(config, x.shape[1], stats, ActionLayout(**dataset["layout"]))
+    net = InverseDynamics(config, x.shape[1], stats, ActionLayout(**dataset["layout"])).to(device)
+    x, y = x.to(device), y.to(device)
     target = (y - net.out_mean) / net.out_std
     held = torch.zeros(len(x), dtype=torch.bool)
     held[torch.randperm(len(x))[: max(1, len(x) // 20)]] = True
+    held = held.to(device)
     xt, yt, xv, yv = x[~held], target[~held], x[held], target[held]
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     # one cycle: warm-up over 5 % of the steps (at least 2), then cosine annealing
     pct = max(0.05, 2.0 / train.steps)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=pct)
-    noise = torch.zeros(x.shape[1])
+    noise = torch.zeros(x.shape[1], device=device)
     noise[-n_proprio:] = train.proprio_noise * net.in_std[-n_proprio:]
     gen = torch.Generator().manual_seed(train.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -341,8 +347,8 @@ def train_idm(
     rows = []
     loss = torch.tensor(0.0)
     for step in tqdm(range(1, train.steps + 1), desc=f"train-idm {config.mode}", disable=not progress):
-        idx = torch.randint(len(xt), (train.batch,), generator=gen)
-        xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen)
+        idx = torch.randint(len(xt), (train.batch,), generator=gen).to(device)  # drawn on the host: one stream
+        xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen).to(device)
         loss = nn.functional.mse_loss(net(xb), yt[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()

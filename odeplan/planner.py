@@ -28,13 +28,14 @@ Times are in seconds; τ = t / horizon_s.
 from __future__ import annotations
 
 import time as _time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
 from odeplan.idm import InverseDynamics, context_features, load_idm, plan_features, proprio
 from odeplan.receding import Plan, PlannerConfig, RecedingHorizon
@@ -47,9 +48,13 @@ class Planner(RecedingHorizon):
     """ODEWorld + inverse-dynamics head; see the module docstring."""
 
     def __init__(
-        self, world: ODEWorld, idm: InverseDynamics, config: PlannerConfig | None = None, backend: str = "torch"
-    ) -> None:
-        self.world, self.idm = world, idm
+        self, world: ODEWorld, idm: InverseDynamics, config: PlannerConfig | None = None, backend: str = "torch",
+        device: str | torch.device = "cpu",
+    ) -> None:  # fmt: skip
+        self.device = resolve_device(device)
+        if backend == "onnxruntime" and self.device.type != "cpu":
+            raise UsageError(f"the onnxruntime backend plans on the CPU here; got device {str(self.device)!r}")
+        self.world, self.idm = world.to(self.device), idm.to(self.device)
         self.config = config or PlannerConfig()
         world.method = self.config.method or idm.config.method
         world.step = self.config.step or idm.config.step
@@ -63,9 +68,10 @@ class Planner(RecedingHorizon):
 
     @staticmethod
     def load(
-        world_dir: str | Path, idm_dir: str | Path, config: PlannerConfig | None = None, backend: str = "torch"
-    ) -> Planner:
-        return Planner(ODEWorld.load(world_dir), load_idm(idm_dir, world_dir), config, backend)
+        world_dir: str | Path, idm_dir: str | Path, config: PlannerConfig | None = None, backend: str = "torch",
+        device: str | torch.device = "cpu",
+    ) -> Planner:  # fmt: skip
+        return Planner(ODEWorld.load(world_dir), load_idm(idm_dir, world_dir), config, backend, device)
 
     @property
     def mode(self) -> str:
@@ -86,15 +92,47 @@ class Planner(RecedingHorizon):
         observation) toward ``goal`` (defaults to the one given to ``reset``); its grid
         starts ``shift_s`` after the observation."""
         start = _time.perf_counter()
-        s = self.world.tokens(observation)
         g = self.world.tokens(goal) if goal is not None else self.goal
         if g is None:
             raise UsageError("no goal: pass goal= or call reset(goal) first")
+        return self._plan(observation, g, time, shift_s, start)
+
+    def plan_many(
+        self, observations: Sequence[Mapping[str, np.ndarray]], goals: Sequence[torch.Tensor],
+        times: Sequence[float], shift_s: float = 0.0,
+    ) -> list[Plan]:  # fmt: skip
+        """One batched plan for several environments: observation b (no batch axis) toward goal
+        b (tokens, ``goal_tokens``), its targets stamped from ``times[b]`` [s]. The compute time
+        of each plan is the batch's. On ONNX Runtime each row equals the plan of that environment
+        alone, bit for bit; torch's batched matrix products can differ from batch 1 in the last
+        float32 bit (about 5e-7 rad)."""
+        if not (len(observations) == len(goals) == len(times)) or not observations:
+            raise UsageError(f"{len(observations)} observations, {len(goals)} goals and {len(times)} times")
+        start = _time.perf_counter()
+        stacked = {k: np.stack([np.asarray(o[k]) for o in observations]) for k in observations[0]}
+        plan = self._plan(stacked, torch.cat(list(goals)), 0.0, shift_s, start)
+        latents = plan.latents.cpu().numpy() if isinstance(plan.latents, torch.Tensor) else plan.latents
+        return [
+            Plan(t, t + plan.times, plan.taus, latents[b : b + 1], plan.targets[b : b + 1], plan.timing_ms, ready=t)
+            for b, t in enumerate(times)
+        ]
+
+    def goal_tokens(self, goal: Mapping[str, np.ndarray]) -> torch.Tensor:
+        """The goal observation as the tokens ``plan_many`` takes (1, ...)."""
+        g = self.world.tokens(goal)
+        if g.shape[0] != 1:
+            raise UsageError(f"goal_tokens takes one goal observation, got a batch of {g.shape[0]}")
+        return g
+
+    def _plan(
+        self, observation: Mapping[str, np.ndarray], g: torch.Tensor, time: float, shift_s: float, start: float
+    ) -> Plan:
+        s = self.world.tokens(observation)
         if g.shape[0] != s.shape[0]:
             if g.shape[0] != 1:
                 raise UsageError(f"{g.shape[0]} goals for {s.shape[0]} observations")
             g = g.expand(s.shape[0], *g.shape[1:])
-        p = torch.from_numpy(proprio(observation, self.idm.config.proprio_keys)).reshape(s.shape[0], -1)
+        p = self._tensor(proprio(observation, self.idm.config.proprio_keys)).reshape(s.shape[0], -1)
         if self.graph is not None:
             return self._graph_plan(observation, s, g, p, time, start)
         encoded = _time.perf_counter()
@@ -109,10 +147,10 @@ class Planner(RecedingHorizon):
                 decoded = self.world.model.decode(latents.flatten(0, 1), anchors).view(b, n, *s.shape[1:])
         decoded_at = _time.perf_counter()
         with torch.inference_mode():
-            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(
+            ref = self._tensor(self.idm.layout.reference(observation)).reshape(
                 s.shape[0], self.idm.layout.relative_dims
             )
-            targets = self.idm.targets(torch.cat([feats, p], dim=1), ref).numpy().astype(np.float64)
+            targets = self.idm.targets(torch.cat([feats, p], dim=1), ref).cpu().numpy().astype(np.float64)
         end = _time.perf_counter()
         taus = shift + self.idm.config.taus
         timing = {
@@ -132,11 +170,15 @@ class Planner(RecedingHorizon):
         """The plan's network part on ONNX Runtime (the encoded tokens and proprioception in)."""
         ref = self.idm.layout.reference(observation).reshape(s.shape[0], self.idm.layout.relative_dims)
         prepared = _time.perf_counter()
-        targets = self.graph.run_graph(s.numpy(), g.numpy(), p.numpy(), ref)
+        targets = self.graph.run_graph(s.cpu().numpy(), g.cpu().numpy(), p.cpu().numpy(), ref)
         end = _time.perf_counter()
         timing = {"prepare": (prepared - start) * 1e3, "graph": (end - prepared) * 1e3, "total": (end - start) * 1e3}
         taus = self.idm.config.taus
         return Plan(time, time + taus * self.world.horizon_s, taus, torch.empty(s.shape[0], 0), targets, timing)
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A host array as a tensor on the planner's device."""
+        return torch.from_numpy(array).to(self.device)
 
     # --- receding horizon ---------------------------------------------------------
     def set_goal(self, goal: Mapping[str, np.ndarray]) -> None:
@@ -172,16 +214,16 @@ class Planner(RecedingHorizon):
         taus = np.concatenate([[now], now + ahead])
         index = np.clip(np.round(taus / (grid[1] - grid[0])).astype(int), 0, len(grid) - 1)
         latents = z[:, index]
-        p = torch.from_numpy(proprio(observation, self.idm.config.proprio_keys)).reshape(z.shape[0], -1)
+        p = self._tensor(proprio(observation, self.idm.config.proprio_keys)).reshape(z.shape[0], -1)
         with torch.inference_mode():
             assert self.goal is not None
             goal = self.goal.expand(z.shape[0], *self.goal.shape[1:])
             context = context_features(cfg, self.world.tokens(observation), goal)
             x = torch.cat([*context, latents.flatten(1), p], dim=1)
-            ref = torch.from_numpy(self.idm.layout.reference(observation)).reshape(
+            ref = self._tensor(self.idm.layout.reference(observation)).reshape(
                 z.shape[0], self.idm.layout.relative_dims
             )
-            targets = self.idm.targets(x, ref).numpy().astype(np.float64)
+            targets = self.idm.targets(x, ref).cpu().numpy().astype(np.float64)
         total = (_time.perf_counter() - start) * 1e3
         timing = {"encode": 0.0, "integrate": 0.0, "decode": 0.0, "inverse_dynamics": total, "total": total}
         plan_taus = shift_s / horizon + cfg.taus

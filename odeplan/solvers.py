@@ -57,10 +57,13 @@ ADAPTIVE = ("dopri5",)
 METHODS = (*TABLEAUS, *ADAPTIVE)
 
 
-def rk_step(field: Field, z: torch.Tensor, tau: torch.Tensor, h: float, tableau: Tableau) -> torch.Tensor:
-    """One step of size h (may be negative) from (z, τ); z (B, D), τ (B,)."""
-    ks: list[torch.Tensor] = []
-    for i in range(tableau.stages):
+def rk_step(
+    field: Field, z: torch.Tensor, tau: torch.Tensor, h: float, tableau: Tableau, k1: torch.Tensor | None = None
+) -> torch.Tensor:
+    """One step of size h (may be negative) from (z, τ); z (B, D), τ (B,). ``k1``: the field at
+    (z, τ) when the caller has it already (its first stage)."""
+    ks: list[torch.Tensor] = [] if k1 is None else [k1]
+    for i in range(len(ks), tableau.stages):
         zi = z
         for j in range(i):
             if tableau.a[i][j] != 0.0:
@@ -161,7 +164,7 @@ def _dense(field: Field, z0: torch.Tensor, grid: list[float], tableau: Tableau, 
     for k in range(n):
         tau = torch.full((batch,), knots[k], dtype=z0.dtype, device=z0.device)
         fs.append(field(z, tau))
-        z = rk_step(field, z, tau, h, tableau)
+        z = rk_step(field, z, tau, h, tableau, k1=fs[-1])  # the Hermite derivative is RK's first stage
         zs.append(z)
     fs.append(field(z, torch.full((batch,), knots[-1], dtype=z0.dtype, device=z0.device)))
     out = []

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from odeplan import checkpoint
 from odeplan.backbones.state import STD_FLOOR, StateBackbone, state_episodes
 from odeplan.data import IMAGE_KEY
+from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, ModelConfig, PTFlow, Sample, TargetSampler
 from odeplan.ptflow.loss import encoder_gradient_shares, objective_loss
@@ -41,7 +42,8 @@ from odeplan.ptflow.loss import encoder_gradient_shares, objective_loss
 class TrainConfig:
     """steps; batch_episodes × windows samples per step; lr, weight_decay of AdamW;
     warmup steps; velocity_decay_start (share of training); clip (gradient norm);
-    horizon_s [s], tau_max and inside_share of the targets; seed; log and checkpoint periods."""
+    horizon_s [s], tau_max and inside_share of the targets; seed; log and checkpoint periods;
+    device."""
 
     steps: int = 20000
     batch_episodes: int = 16
@@ -57,6 +59,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1000
+    device: str = "cpu"  # 'cpu', 'cuda' or 'auto' (odeplan.device); several processes: each its own GPU
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_episodes < 1 or self.windows < 1:
@@ -67,6 +70,7 @@ class TrainConfig:
             raise UsageError(f"velocity_decay_start must be in (0, 1], got {self.velocity_decay_start}")
         if self.lr <= 0 or self.clip <= 0:
             raise UsageError("lr and clip must be positive")
+        resolve_device(self.device)  # a GPU that is not there: said before any data loads
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,10 @@ class Trainer:
         self.rank, self.world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
         torch.manual_seed(self.config.seed)  # the same initial weights on every rank
         self.rng = np.random.default_rng([self.config.seed, self.rank])  # its own samples per rank
-        self.model = PTFlow(self.model_config)
+        self.device = resolve_device(self.config.device)
+        if self.device.type == "cuda" and self.world_size > 1:
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        self.model = PTFlow(self.model_config).to(self.device)
         world = [*self.model.encoder.parameters(), *self.model.decoder.parameters()]
         self.optimizer = torch.optim.AdamW(
             [{"params": world}, {"params": list(self.model.velocity.parameters())}],
@@ -180,8 +187,9 @@ class Trainer:
             from torch.nn.parallel import DistributedDataParallel
 
             if not dist.is_initialized():
-                dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-            self.loss_module = DistributedDataParallel(self.loss_module)
+                dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.loss_module = DistributedDataParallel(self.loss_module, device_ids=ids)
 
     # --- checkpoints --------------------------------------------------------------
     def config_dict(self) -> dict[str, Any]:
@@ -246,7 +254,7 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         lr_world, lr_velocity = self.set_lr()
         ahead, drawn = self.loss_config.frames_ahead()
-        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead, draw_ahead=drawn)
+        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead, draw_ahead=drawn).to(self.device)
         loss, terms = self.loss_module(batch)
         if (self.step + 1) % self.config.log_every == 0 and self.world_size == 1:  # how the terms share f_dyn
             terms.update(encoder_gradient_shares(self.model, batch, self.loss_config))
@@ -275,7 +283,7 @@ class Trainer:
         ]
         if writer:
             self.out.mkdir(parents=True, exist_ok=True)
-            _truncate_log(log_path, self.step)  # rows logged after the checkpoint by a killed run
+            checkpoint.truncate_log(log_path, self.step)  # rows logged after the checkpoint by a killed run
             new = not log_path.exists()
             if not new:  # a log from an older version keeps its own columns
                 with log_path.open(newline="") as f:
@@ -310,24 +318,6 @@ class Trainer:
         return terms
 
 
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop the rows of ``path`` past ``step`` (atomically), so a run resumed from a checkpoint
-    older than its last log rows (a hard kill in between) does not log those steps twice."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    if len(rows) < 2:
-        return
-    kept = [rows[0]] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
-    if len(kept) == len(rows):
-        return
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
-        csv.writer(f).writerows(kept)
-    os.replace(tmp, path)
-
-
 def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
     return json.loads(json.dumps(rng.bit_generator.state, default=int))
 
@@ -337,7 +327,7 @@ def train_world_model(
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float = STD_FLOOR,
-    obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame",
+    obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
@@ -345,7 +335,8 @@ def train_world_model(
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
     floor of a state model's normalisation; ``obs_noise`` ((key, std) pairs in each key's
     units): noise on the state each training sample starts from (state models);
-    ``velocity_units``: 'frame' or 'tau', the units of L_v (``LossConfig``)."""
+    ``velocity_units``: 'frame' or 'tau', the units of L_v (``LossConfig``); ``device``: where
+    the networks train ('cpu', 'cuda', 'auto'); the held-out scores are computed on the CPU."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
@@ -368,7 +359,7 @@ def train_world_model(
     held_out = max(1, len(episodes) // 10)
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
-    config = preset.train_config(steps, seed=seed, lr=lr)
+    config = preset.train_config(steps, seed=seed, lr=lr, device=device)
     sampler = sampler_for(config, train_eps, train_ts, noise)
     loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
                       velocity_units=velocity_units)  # fmt: skip

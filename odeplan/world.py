@@ -7,6 +7,7 @@ integrates dz/dτ = v_θ(z, τ; z_0, c) with an ODE solver to every τ of a grid
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ import torch
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
 from odeplan.data import IMAGE_KEY
+from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import ModelConfig, PTFlow
 from odeplan.ptflow.loss import STEP_OBJECTIVES, next_latent
@@ -46,6 +48,16 @@ class ODEWorld:
     objective: str = "first_order"
     frame_tau: float = 0.02
     image_key: str = IMAGE_KEY
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+
+    def to(self, device: str | torch.device) -> ODEWorld:
+        """The networks (model and an image backbone) moved to ``device`` ('cpu', 'cuda',
+        'auto'); ``tokens`` then gives tensors there."""
+        self.device = resolve_device(device)
+        self.model.to(self.device)
+        if hasattr(self.backbone, "to"):
+            self.backbone.to(self.device)
+        return self
 
     @staticmethod
     def load(directory: str | Path, method: str = "rk4", step: float = 0.05) -> ODEWorld:
@@ -80,14 +92,14 @@ class ODEWorld:
         """Feature tokens (B, N, C) of observations with a leading batch (or time) axis, or of
         a single observation (B = 1)."""
         if isinstance(self.backbone, StateBackbone):
-            s = self.backbone.encode(observation)
+            s = self.backbone.encode(observation).to(self.device)
             return s.unsqueeze(0) if s.ndim == 2 else s
         key = self.image_key
         if key not in observation:
             raise UsageError(
                 f"this world model reads images: the observation lacks {key!r} (keys: {sorted(observation)})"
             )
-        images = torch.from_numpy(np.ascontiguousarray(observation[key]))
+        images = torch.from_numpy(np.ascontiguousarray(observation[key])).to(self.device)
         if images.ndim == 3:
             images = images.unsqueeze(0)
         with torch.inference_mode():
@@ -103,7 +115,8 @@ class ODEWorld:
             if self.stepwise:
                 return self._discrete(z_0, c, taus)
             dense = self.method in ("euler", "midpoint", "rk4")
-            z = integrate(self.model.field(z_0, c), z_0.flatten(1), taus, self.method, self.step, dense=dense)
+            field = self.model.field(z_0, c, reuse=True)
+            z = integrate(field, z_0.flatten(1), taus, self.method, self.step, dense=dense)
         return z.view(z.shape[0], *z_0.shape)
 
     def _discrete(self, z_0: torch.Tensor, c: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:

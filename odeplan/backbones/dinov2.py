@@ -101,6 +101,12 @@ class Dinov2Backbone:
         """(N, C) of the feature tokens."""
         return self.grid * self.grid, self.channels
 
+    def to(self, device: torch.device) -> Dinov2Backbone:
+        """The model and the pixel statistics on ``device``."""
+        self.model.to(device)
+        self._mean, self._std = self._mean.to(device), self._std.to(device)
+        return self
+
     def pixels(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) → the normalised model input (B, 3, R, R)."""
         if images.ndim != 4 or images.shape[-1] != 3:

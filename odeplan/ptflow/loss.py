@@ -205,7 +205,7 @@ def encoder_gradient_shares(model: PTFlow, batch: Sample, config: LossConfig) ->
             continue
         grads = torch.autograd.grad(weight * term, params, retain_graph=True, allow_unused=True)
         out[f"grad_{name}_encoder"] = float(torch.sqrt(sum((g.pow(2).sum() for g in grads if g is not None),
-                                                           torch.zeros(()))))  # fmt: skip
+                                                           torch.zeros((), device=term.device))))  # fmt: skip
     return out
 
 

@@ -148,10 +148,15 @@ class FiLM(nn.Module):
         nn.init.zeros_(last.bias)
         self.net = nn.Sequential(nn.Linear(2 * frequencies, width), nn.SiLU(), last)
 
-    def forward(self, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    def coefficients(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """γ(τ), β(τ): (B, width) each."""
         freqs: torch.Tensor = self.freqs  # type: ignore[assignment]
         angles = tau[:, None] * freqs
         gamma, beta = self.net(torch.cat([angles.sin(), angles.cos()], dim=-1)).chunk(2, dim=-1)
+        return gamma, beta
+
+    def forward(self, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.coefficients(tau)
         return x * (1 + gamma) + beta
 
 
@@ -169,11 +174,39 @@ class VelocityField(nn.Module):
         self.fc3 = nn.Linear(w, flat)
         self.act = nn.SiLU()
 
-    def forward(self, z_t: torch.Tensor, tau: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    def modulation(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Both FiLM layers' (γ, β) at τ (B,): they depend on τ alone, so a solver that meets
+        the same τ again (RK4's two mid-step stages, the grid's knots) can reuse them."""
+        return (*self.film1.coefficients(tau), *self.film2.coefficients(tau))
+
+    def kept_modulation(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``modulation`` at the one τ every row of ``tau`` holds, (1, width) each, computed once
+        per τ and kept while the FiLM weights are unchanged: a planner meets the same grid at
+        every replan. An in-place change of a weight (an optimiser step, ``load_state_dict``)
+        bumps its version counter, which empties the store."""
+        film = self.__dict__.get("_film") or self.__dict__.setdefault(
+            "_film", [*self.film1.parameters(), *self.film2.parameters()]
+        )
+        version = (tau.device, tau.dtype, *(p._version for p in film))
+        kept: dict[float, tuple[torch.Tensor, ...]] = self.__dict__.setdefault("_kept", {})
+        if self.__dict__.get("_kept_version") != version:
+            kept.clear()
+            self.__dict__["_kept_version"] = version
+        key = float(tau[0])
+        found = kept.get(key)
+        if found is None:
+            found = kept[key] = self.modulation(tau[:1])
+        return found
+
+    def forward(
+        self, z_t: torch.Tensor, tau: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor,
+        modulation: tuple[torch.Tensor, ...] | None = None,
+    ) -> torch.Tensor:  # fmt: skip
         b = z_t.shape[0]
+        g1, b1, g2, b2 = modulation if modulation is not None else self.modulation(tau)
         x = torch.cat([z_t.reshape(b, -1), z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1)
-        x = self.act(self.film1(self.fc1(x), tau))
-        x = self.act(self.film2(self.fc2(x), tau))
+        x = self.act(self.fc1(x) * (1 + g1) + b1)
+        x = self.act(self.fc2(x) * (1 + g2) + b2)
         return self.fc3(x).view(b, *self.shape)
 
 
@@ -208,11 +241,17 @@ class PTFlow(nn.Module):
         """ŝ = g_dyn(z; s_0): (B, N, C)."""
         return self.decoder(z, s_0)
 
-    def field(self, z_0: torch.Tensor, c: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-        """v(z, τ) for the ODE solvers, with z_0 and c fixed; z flat (B, K·D)."""
+    def field(
+        self, z_0: torch.Tensor, c: torch.Tensor, reuse: bool = False
+    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """v(z, τ) for the ODE solvers, with z_0 and c fixed; z flat (B, K·D). ``reuse``: the
+        FiLM modulation of every τ met is kept (``VelocityField.kept_modulation``; the solvers
+        give all rows one τ), for inference without gradients; not for graphs being traced or
+        exported (it reads τ's value)."""
         shape = z_0.shape
 
         def v(z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            return self.velocity(z.view(shape), tau, z_0, c).reshape(shape[0], -1)
+            modulation = self.velocity.kept_modulation(tau) if reuse else None
+            return self.velocity(z.view(shape), tau, z_0, c, modulation).reshape(shape[0], -1)
 
         return v

@@ -19,7 +19,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,6 +57,16 @@ class Sample:
     s_ahead: torch.Tensor | None = None  # the state ``ahead`` frames after s_t (held at the end)
     tau_ahead: torch.Tensor | None = None
     frame_tau: torch.Tensor | None = None  # (B,): the length in τ of a frame of each sample's episode
+
+    def to(self, device: torch.device) -> Sample:
+        """The batch on ``device`` (itself when it is there already)."""
+        if self.s_0.device == device:
+            return self
+        moved: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            moved[f.name] = None if value is None else value.to(device)
+        return Sample(**moved)
 
 
 class TargetSampler:

@@ -44,7 +44,7 @@ class PlanView:
             import torch
 
             with torch.inference_mode():
-                image = world.backbone.decode(plan.decoded[:1, -1]).numpy()[0]
+                image = world.backbone.decode(plan.decoded[:1, -1]).cpu().numpy()[0]
                 image = np.kron(image, np.ones((self.size // image.shape[0], self.size // image.shape[1], 1)))
                 image = image.astype(np.uint8)
         if image is None:

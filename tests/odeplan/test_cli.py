@@ -49,11 +49,12 @@ def test_collect_train_train_idm_run_chain(tmp_path):
     argv = ["collect", "--task", "push", "--episodes", "3", "--out", str(data), "--image-size", "0", "--quiet"]
     assert main(argv) == 0
     world = runs / "wm"
-    assert main(["train", "--data", str(data), "--out", str(world), "--size", "ci", "--steps", "20", "--quiet"]) == 0
+    argv = ["train", "--data", str(data), "--out", str(world), "--size", "ci", "--steps", "20", "--quiet"]
+    assert main([*argv, "--device", "auto"]) == 0  # a GPU where there is one, else this CPU
     for mode in ("sequential", "bc"):
         out = runs / ("bc" if mode == "bc" else f"idm-{mode}")
         argv = ["train-idm", "--world", str(world / "checkpoint"), "--data", str(data), "--out", str(out)]
-        assert main([*argv, "--mode", mode, "--steps", "20", "--quiet"]) == 0
+        assert main([*argv, "--mode", mode, "--steps", "20", "--quiet", "--device", "auto"]) == 0
         assert (out / "checkpoint" / "model.safetensors").exists()
     ck = tmp_path / "ck"
     ck.mkdir()

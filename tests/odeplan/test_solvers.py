@@ -91,6 +91,6 @@ def test_dense_output_matches_the_solution_between_steps_at_no_extra_cost():
 
     fine = torch.linspace(0, 1, 101, dtype=torch.float64)
     z = integrate(counted, Z0, fine, "rk4", step=0.05, dense=True)
-    assert len(calls) == 20 * 4 + 21  # 20 RK4 steps and the derivative at each knot
+    assert len(calls) == 20 * 3 + 21  # the derivative at each knot, and 3 more stages per RK4 step
     for i in (0, 7, 50, 63, 100):
         np.testing.assert_allclose(z[i].numpy(), exact(Z0, float(fine[i])).numpy(), atol=2e-5)
