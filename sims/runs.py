@@ -32,11 +32,15 @@ def default_checkpoint(task: str) -> Path:
 def run(
     task: str = "push", policy: str = "planner", episodes: int = 50, seed: int = 1000,
     checkpoint: str | Path | None = None, mode: str = "sequential", video: str | None = None,
-    progress: bool = True, on_divergence: str = "fault", **planner_kw: Any,
+    progress: bool = True, on_divergence: str = "fault", envs: int = 1, backend: str = "torch", gather: str = "all",
+    device: str = "cpu", **planner_kw: Any,
 ) -> dict[str, Any]:  # fmt: skip
     """Closed-loop episodes on seeds ``seed …``; returns the summary with per-episode records.
     ``tracking_error`` is the environment's own target error (the Panda and Pusher: the largest
-    joint error in rad; Meta-World by its mocap: metres from the hand to its target)."""
+    joint error in rad; Meta-World by its mocap: metres from the hand to its target).
+    ``envs`` > 1: that many environments in worker processes, planned for in one batched call
+    (``sims.core.vector``; ``gather``: 'all' or 'ready', see ``run_many``); ``backend``: the
+    planner's, 'torch' or 'onnxruntime'; ``device``: where its torch networks run."""
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
     task = registry.check_task(task)
@@ -47,10 +51,53 @@ def run(
     camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).name != "panda")
     if camera and not registry.has_camera(task):
         raise SimConfigError(f"{task} has no camera here: it runs state models only, without --video")
+    if envs > 1:
+        if video:
+            raise SimConfigError("--video records one environment: run it with --envs 1")
+        kw = {"gather": gather, "device": device, **planner_kw}
+        results = _run_vector(task, policy, episodes, seed, checkpoint, mode, progress, on_divergence, envs,
+                              64 if camera else 0, backend, kw)  # fmt: skip
+    else:
+        results = _run_one(task, policy, episodes, seed, checkpoint, mode, video, progress, on_divergence, camera,
+                           backend, {"device": device, **planner_kw})  # fmt: skip
+    return {
+        "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
+        "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed, "envs": envs,
+        **({"gather": gather} if envs > 1 else {}),
+        **summarise(results), "video": video, "episodes_detail": [r.record() for r in results],
+    }  # fmt: skip
+
+
+def _run_vector(
+    task: str, policy: str, episodes: int, seed: int, checkpoint: Any, mode: str, progress: bool,
+    on_divergence: str, envs: int, image_size: int, backend: str, planner_kw: dict[str, Any],
+) -> list[EpisodeResult]:  # fmt: skip
+    from sims.core.vector import VectorLoop
+
+    loop = VectorLoop(task, policy, checkpoint, mode, envs, image_size, backend, on_divergence, **planner_kw)
+    bar = tqdm(total=episodes, desc=f"{policy} {task} ×{envs}", disable=not progress)
+    done: list[EpisodeResult] = []
+
+    def tick(result: EpisodeResult) -> None:
+        done.append(result)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(x.success for x in done)}/{len(done)}")
+
+    try:
+        return loop.run(range(seed, seed + episodes), on_result=tick)
+    finally:
+        bar.close()
+
+
+def _run_one(
+    task: str, policy: str, episodes: int, seed: int, checkpoint: Any, mode: str, video: str | None,
+    progress: bool, on_divergence: str, camera: bool, backend: str, planner_kw: dict[str, Any],
+) -> list[EpisodeResult]:  # fmt: skip
     env = registry.make_env(task, image_size=64 if camera else 0)  # state models need no camera
     results: list[EpisodeResult] = []
     try:
-        driver, world = make_driver(policy, env, checkpoint, mode, **({"decode": True} if video else {}), **planner_kw)
+        extra: dict[str, Any] = {"decode": True} if video else {}
+        driver, world = make_driver(policy, env, checkpoint, mode, backend, **extra, **planner_kw)
         view = registry.make_view(env, world) if video else None
         bar = tqdm(range(episodes), desc=f"{policy} {task}", disable=not progress)
         for k in bar:
@@ -63,11 +110,7 @@ def run(
             view.close()
     finally:
         env.close()
-    return {
-        "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
-        "obs": obs_kind, "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
-        **summarise(results), "video": video, "episodes_detail": [r.record() for r in results],
-    }  # fmt: skip
+    return results
 
 
 def collect(

@@ -36,6 +36,27 @@ def key_list(text: str) -> tuple[str, ...]:
     return keys
 
 
+BACKENDS = ("torch", "onnxruntime")
+DEVICES = ("cpu", "cuda", "auto")  # as odeplan.device, which the command line does not import (no torch)
+DEVICE_HELP = "where the networks run: cpu, cuda (a GPU), or auto (a GPU when torch sees one)"
+GATHER = ("all", "ready")
+GATHER_HELP = (
+    "plan once every environment waits (all: one call per replan) or for those that wait (ready: planning "
+    "overlaps physics, faster on CPU cores)"
+)
+
+
+def count_list(text: str) -> tuple[int, ...]:
+    """Comma-separated positive integers, e.g. ``1,8,32`` (environment counts)."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated counts, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated counts >= 1, got {text!r}")
+    return values
+
+
 def int_list(text: str) -> tuple[int, ...]:
     """Comma-separated non-negative integers, e.g. ``0,45`` (frame indices)."""
     try:

@@ -21,6 +21,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _bench_replan(args)
     if args.what == "robust":
         return _bench_robust(args)
+    if args.what == "envs":
+        return _bench_envs(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -52,7 +54,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
         demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
-        target_noise=args.target_noise,
+        target_noise=args.target_noise, envs=_one_count(args.envs),
     )  # fmt: skip
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
@@ -74,6 +76,7 @@ def _bench_robust(args: argparse.Namespace) -> int:
     result = bench_robust(
         args.task or "push", args.policy, args.mode, args.checkpoint, args.disturbances, args.episodes, args.seed,
         args.scale, args.video_failures, progress=not args.quiet, latency_ms=args.latency_ms,
+        envs=_one_count(args.envs), backend=args.backend, gather=args.gather,
     )  # fmt: skip
     nominal = result["nominal"]
     rows = [["nominal", nominal["success_rate"], 1.0, nominal["time_to_success_s"], nominal["limit_violations"],
@@ -240,3 +243,26 @@ def _has_onnx() -> bool:
     import importlib.util
 
     return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxscript", "onnxruntime"))
+
+
+def _one_count(envs: tuple[int, ...] | None) -> int:
+    if envs is None:
+        return 1
+    if len(envs) != 1:
+        raise UsageError(f"--envs takes one count here, got {','.join(map(str, envs))}")
+    return envs[0]
+
+
+def _bench_envs(args: argparse.Namespace) -> int:
+    from sims.bench.vector import bench_envs
+
+    result = bench_envs(
+        args.task or "push", args.policy, args.mode, args.checkpoint, args.envs or (1, 8, 32), args.episodes,
+        args.seed, 4.0 if args.latency_ms is None else args.latency_ms, args.backend, progress=not args.quiet,
+    )  # fmt: skip
+    rows = [[r["envs"], r["gather"] or "", r["episodes_per_min"], r["speedup"], r["success_rate"], r["mean_batch"],
+             f"{r['same_as_one_env']}/{result['episodes']}"] for r in result["rows"].values()]  # fmt: skip
+    print(table(rows, ["envs", "gather", "episodes/min", "× one env", "success", "mean batch", "same as one env"]))
+    print(f"{result['policy']} on {result['task']}, {result['backend']}, latency {result['latency']}")
+    write_json(args.json, result)
+    return 0

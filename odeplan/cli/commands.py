@@ -46,8 +46,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.data, args.out, size=args.size, steps=args.steps, lr=args.lr, seed=args.seed, obs=args.obs,
         backbone_dir=args.backbone, jvp=args.jvp, stop_gradient=not args.no_stop_gradient, resume=args.resume,
         progress=not args.quiet, normalise_velocity=args.normalise_velocity, state_keys=args.state_keys,
-        velocity_units=args.velocity_units,
-        image_key=args.image_key, std_floor=args.std_floor, obs_noise=args.obs_noise,
+        velocity_units=args.velocity_units, image_key=args.image_key, std_floor=args.std_floor,
+        obs_noise=args.obs_noise, device=args.device,
     )  # fmt: skip
     if result is None:  # under torchrun only rank 0 evaluates and writes
         return 0
@@ -189,7 +189,7 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
         **({"proprio_keys": args.state_keys} if args.state_keys else {}),
     )  # fmt: skip
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed, obs_noise=args.obs_noise,
-                           obs_noise_copies=args.obs_noise_copies)  # fmt: skip
+                           obs_noise_copies=args.obs_noise_copies, device=args.device)  # fmt: skip
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
     print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
     write_json(args.json, result)
@@ -202,7 +202,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     fixed = {} if args.latency_ms is None else {"charged_latency_s": args.latency_ms / 1e3}
     summary = run(
         args.task, args.policy, args.episodes, args.seed, args.checkpoint, args.mode, args.video,
-        progress=not args.quiet, **fixed,
+        progress=not args.quiet, envs=args.envs, backend=args.backend, gather=args.gather, device=args.device,
+        **fixed,
     )  # fmt: skip
     summary["latency"] = "measured" if args.latency_ms is None else f"fixed {args.latency_ms} ms"
     print(table([[k, v] for k, v in summary.items() if not isinstance(v, list | dict)], ["", "value"]))

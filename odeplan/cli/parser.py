@@ -7,9 +7,15 @@ import sys
 from collections.abc import Sequence
 
 from odeplan.cli.args import (
+    BACKENDS,
+    DEVICE_HELP,
+    DEVICES,
+    GATHER,
+    GATHER_HELP,
     LATENCY_HELP,
     TASK_CHOICES,
     TASK_HELP,
+    count_list,
     image_size_arg,
     int_list,
     key_list,
@@ -68,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust")
-    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust"))
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust, envs")
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust", "envs"))
     p.add_argument("--task", type=task_name, default=None,
                    help="sim: the task (push); experts: one task; replan, robust: the task (push)")  # fmt: skip
     p.add_argument("--policy", choices=("planner", "bc", "expert"), default="planner", help="robust: who drives")
@@ -82,7 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scale", type=positive_float, default=1.0, help="robust: times the default magnitudes")
     p.add_argument("--video-failures", default=None, help="robust: a folder for a video of each failed episode")
-    p.add_argument("--latency-ms", type=nonnegative_float, default=None, help="robust: " + LATENCY_HELP)
+    p.add_argument("--latency-ms", type=nonnegative_float, default=None,
+                   help="robust, envs: " + LATENCY_HELP + " (envs: 4 unless given)")  # fmt: skip
+    p.add_argument("--envs", type=count_list, default=None,
+                   help="robust, suite: environments in worker processes, planned in batches (1); "
+                   "envs: the counts to time (1,8,32)")  # fmt: skip
+    p.add_argument("--backend", choices=BACKENDS, default="torch", help="robust, envs: the planner's backend")
+    p.add_argument("--gather", choices=GATHER, default="all", help="robust --envs N: " + GATHER_HELP)
     p.add_argument("--steps", type=positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
@@ -174,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("predict", help="video / plots of a trained model's predictions for one episode")
@@ -241,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)
     p.set_defaults(func=cmd_train_idm)
 
     p = sub.add_parser("run", help="closed-loop episodes: planner, baselines or the expert, with figures")
@@ -252,8 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
     p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
     p.add_argument("--latency-ms", type=nonnegative_float, default=None, help=LATENCY_HELP)
+    p.add_argument("--envs", type=positive_int, default=1,
+                   help="environments in worker processes, planned for in one batched call (1: here)")  # fmt: skip
+    p.add_argument("--backend", choices=BACKENDS, default="torch",
+                   help="the planner's: torch, or onnxruntime (the onnx extra)")  # fmt: skip
+    p.add_argument("--gather", choices=GATHER, default="all", help="--envs N: " + GATHER_HELP)
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("export", help="write a checkpoint head's plan as one ONNX graph (runs without torch)")

@@ -31,9 +31,13 @@ def bench_robust(
     task: str = "push", policy: str = "planner", mode: str = "velocity", checkpoint: str | Path | None = None,
     disturbances: str | None = None, episodes: int = 50, seed: int = 1000, scale: float = 1.0,
     video_failures: str | Path | None = None, progress: bool = True, latency_ms: float | None = None,
+    envs: int = 1, backend: str = "torch", gather: str = "all",
 ) -> dict[str, Any]:  # fmt: skip
     """The nominal run and one run per disturbance on seeds ``seed …`` (see the module docstring);
-    ``latency_ms``: charge that compute time to every plan instead of the measured one."""
+    ``latency_ms``: charge that compute time to every plan instead of the measured one; ``envs``
+    > 1: that many environments in worker processes, planned for in one batched call
+    (``sims.core.vector``, ``gather`` as there); ``backend``: the planner's, 'torch' or
+    'onnxruntime'."""
     from sims.runs import default_checkpoint
 
     if policy not in POLICIES:
@@ -45,15 +49,26 @@ def bench_robust(
     if disturbances is None and obs_kind == "pixels":
         disturbances = ",".join((*DEFAULT_SET, *PIXEL_SET))
     chosen = make_disturbances(disturbances, scale)  # bad names or scale: said before any model loads
-    env = registry.make_env(task, image_size=64 if obs_kind == "pixels" else 0)
+    if envs > 1 and video_failures:
+        raise SimConfigError("--video-failures records one environment: run it with --envs 1")
+    image_size = 64 if obs_kind == "pixels" else 0
+    env = registry.make_env(task, image_size=image_size)
     out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
                            "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,
-                           "episodes": episodes, "scale": scale, "disturbances": {},
+                           "episodes": episodes, "scale": scale, "disturbances": {}, "envs": envs,
                            "latency": "measured" if latency_ms is None else f"fixed {latency_ms} ms"}  # fmt: skip
-    fixed = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
+    fixed: dict[str, Any] = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
     try:
-        driver, world = make_driver(policy, env, checkpoint, mode, **fixed)
-        view = registry.make_view(env, world) if video_failures else None
+        if envs > 1:
+            from sims.core.vector import VectorLoop
+
+            driver: Any = VectorLoop(
+                task, policy, checkpoint, mode, envs, image_size, backend=backend, gather=gather, **fixed
+            )
+            view = None
+        else:
+            driver, world = make_driver(policy, env, checkpoint, mode, backend, **fixed)
+            view = registry.make_view(env, world) if video_failures else None
         nominal = _run(env, driver, Disturbance(), episodes, seed, view, video_failures, progress, policy)
         out["nominal"] = nominal
         for d in chosen:
@@ -77,17 +92,30 @@ def _run(
     env: Any, driver: Any, disturbance: Disturbance, episodes: int, seed: int, view: Any,
     video_failures: str | Path | None, progress: bool, policy: str,
 ) -> dict[str, Any]:  # fmt: skip
+    """The episodes of one disturbance; ``driver`` is a ``VectorLoop`` when they run in workers."""
+    from sims.core.vector import VectorLoop
+
     results: list[EpisodeResult] = []
-    bar = tqdm(range(episodes), desc=f"{policy} {env.task} {disturbance.name}", disable=not progress)
-    for k in bar:
-        result = run_episode(env, driver, seed + k, view=view, disturbance=disturbance)
+    bar = tqdm(total=episodes, desc=f"{policy} {env.task} {disturbance.name}", disable=not progress)
+
+    def done(result: EpisodeResult) -> None:
         if video_failures and not result.success and result.frames:
             folder = Path(video_failures)
-            write_video(folder / f"{env.task.replace(':', '_')}_{policy}_{disturbance.name}_{seed + k}.mp4",
+            write_video(folder / f"{env.task.replace(':', '_')}_{policy}_{disturbance.name}_{result.seed}.mp4",
                         result.frames + result.frames[-1:] * 10, fps=view.fps)  # fmt: skip
         result.frames = []
         results.append(result)
+        bar.update(1)
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+
+    seeds = range(seed, seed + episodes)
+    if isinstance(driver, VectorLoop):
+        driver.run(seeds, disturbance, on_result=done)
+    else:
+        for s in seeds:
+            done(run_episode(env, driver, s, view=view, disturbance=disturbance))
+    bar.close()
+    results.sort(key=lambda r: r.seed)
     summary = summarise(results)
     row = {k: summary[k] for k in KEPT}
     row["events"] = [r.events for r in results[:3]]

@@ -68,9 +68,10 @@ def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
     world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
-    target_noise: float = 0.0,
+    target_noise: float = 0.0, envs: int = 1,
 ) -> dict[str, Any]:  # fmt: skip
-    """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means.
+    """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means;
+    ``envs`` > 1 runs each policy's episodes in that many worker processes (``sims.core.vector``).
 
     ``multitask``: also one world model and heads trained on every task's demonstrations
     together (``<root>/multitask``), each task told apart only by its goal observation,
@@ -91,7 +92,8 @@ def bench_suite(
             raise MissingCheckpointError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}
         for policy in ("planner", "bc", "expert"):
-            r = run(task, policy, episodes, seed, None if policy == "expert" else ck, mode, progress=progress)
+            ck_or_none = None if policy == "expert" else ck
+            r = run(task, policy, episodes, seed, ck_or_none, mode, progress=progress, envs=envs)
             row[policy] = r["success_rate"]
             row[f"{policy}_diverged"] = r["diverged"]
             if "return_mean" in r:  # the environment's own return, beside success (Pusher)
@@ -115,7 +117,7 @@ def bench_suite(
         ck = train_checkpoint(folder, data, prepare_size or "default", lr, mode, progress, world_steps, head_steps)
         for task in names:
             for policy in ("planner", "bc"):
-                r = run(task, policy, episodes, seed, ck, mode, progress=progress)
+                r = run(task, policy, episodes, seed, ck, mode, progress=progress, envs=envs)
                 result["tasks"][task][f"{policy}_multitask"] = r["success_rate"]
     rows = list(result["tasks"].values())
     policies = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if multitask else [])

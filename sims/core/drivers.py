@@ -165,11 +165,13 @@ def checkpoint_obs(checkpoint: str | Path) -> str:
 
 
 def make_driver(
-    policy: str, env: Any, checkpoint: str | Path | None, mode: str = "sequential", **planner_kw: Any
-) -> tuple[Driver, Any]:
+    policy: str, env: Any, checkpoint: str | Path | None, mode: str = "sequential", backend: str = "torch",
+    device: str = "cpu", **planner_kw: Any,
+) -> tuple[Driver, Any]:  # fmt: skip
     """(driver, its world model or None) for ``policy`` (one of POLICIES). ``checkpoint``: a
     folder with ``world/`` and a head folder per mode (``idm-<mode>/``, ``bc/``); the expert
-    needs ``env`` only."""
+    needs ``env`` only; ``backend``: 'torch' or 'onnxruntime' (the ``onnx`` extra); ``device``:
+    where the torch networks run ('cpu', 'cuda', 'auto')."""
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy == "expert":
@@ -183,5 +185,5 @@ def make_driver(
     if not head.exists():
         raise MissingCheckpointError(f"no head for policy {policy!r} at {head}; make one with odeplan train-idm")
     config = PlannerConfig(open_loop=policy == "open-loop", **planner_kw)
-    planner = Planner.load(root / "world", head, config)
+    planner = Planner.load(root / "world", head, config, backend, device)
     return PlannerDriver(planner, policy), planner.world

@@ -1,0 +1,98 @@
+"""``odeplan bench envs``: closed-loop throughput against the number of environments.
+
+The same seeds run with one environment in the main process (``--envs 1``, the loop of
+``odeplan run``) and then with N environments in worker processes, planned for in batches
+(``sims.core.vector``). Per N: episodes per minute of wall time, the speed-up over one
+environment, the success rate, the mean batch size of the plans and how many episodes
+equal their one-environment run exactly (the same control steps, success, time and tracking
+error, bit for bit), for plans gathered from every environment ('all') and from those ready
+('ready'). A fixed charged latency (``latency_ms``) keeps the episodes independent
+of the machine's load; on ONNX Runtime they then match one environment exactly.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sims.core.loop import EpisodeResult, summarise
+from sims.exceptions import SimConfigError
+
+
+def _same(a: EpisodeResult, b: EpisodeResult) -> bool:
+    return (a.success, a.time_to_success, a.control_steps, a.tracking_error) == (
+        b.success, b.time_to_success, b.control_steps, b.tracking_error,
+    )  # fmt: skip
+
+
+def _ticker(bar: Any) -> Any:
+    return lambda _result: bar.update(1)
+
+
+def bench_envs(
+    task: str = "push", policy: str = "planner", mode: str = "sequential", checkpoint: str | Path | None = None,
+    envs: tuple[int, ...] = (1, 8, 32), episodes: int = 32, seed: int = 1000, latency_ms: float | None = 4.0,
+    backend: str = "torch", gathers: tuple[str, ...] = ("all", "ready"), progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Episodes per minute for each N in ``envs``, with each way of gathering plans in
+    ``gathers`` (``sims.core.vector.run_many``), on seeds ``seed …`` (see the module docstring)."""
+    from sims import registry
+    from sims.core.drivers import checkpoint_obs, make_driver
+    from sims.core.loop import run_episode
+    from sims.core.vector import VectorLoop
+    from sims.runs import default_checkpoint
+
+    if not envs or min(envs) < 1:
+        raise SimConfigError(f"envs must be environment counts >= 1, got {envs}")
+    task = registry.check_task(task)
+    if checkpoint is None and policy != "expert":
+        checkpoint = default_checkpoint(task)
+    image_size = 64 if checkpoint is not None and checkpoint_obs(checkpoint) == "pixels" else 0
+    fixed: dict[str, Any] = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
+    seeds = list(range(seed, seed + episodes))
+    rows: dict[str, Any] = {}
+    reference: list[EpisodeResult] | None = None
+    runs = [(1, "all")] + [(n, g) for n in sorted(set(envs) - {1}) for g in gathers]
+    for n, gather in runs:
+        bar = tqdm(total=episodes, desc=f"{policy} {task} ×{n} {gather}", disable=not progress)
+        start = time.perf_counter()
+        batches: list[int] = []
+        if n == 1:
+            env = registry.make_env(task, image_size=image_size)
+            try:
+                driver, _ = make_driver(policy, env, checkpoint, mode, backend, **fixed)
+                results = []
+                for s in seeds:
+                    results.append(run_episode(env, driver, s))
+                    bar.update(1)
+            finally:
+                env.close()
+        else:
+            loop = VectorLoop(task, policy, checkpoint, mode, n, image_size, backend=backend, gather=gather, **fixed)
+            results = loop.run(seeds, on_result=_ticker(bar))
+            batches = [] if loop.server is None else loop.server.batches
+        wall = time.perf_counter() - start
+        bar.close()
+        reference = reference or results
+        summary = summarise(results)
+        rows["1" if n == 1 else f"{n} {gather}"] = {
+            "envs": n,
+            "gather": gather if n > 1 else None,
+            "wall_s": wall,
+            "episodes_per_min": episodes / wall * 60.0,
+            "success_rate": summary["success_rate"],
+            "mean_batch": float(np.mean(batches)) if batches else 1.0,
+            "same_as_one_env": sum(_same(a, b) for a, b in zip(results, reference, strict=True)),
+        }
+    one = rows["1"]["episodes_per_min"]
+    for row in rows.values():
+        row["speedup"] = row["episodes_per_min"] / one
+    return {
+        "task": task, "policy": policy, "mode": mode if policy != "expert" else None, "backend": backend,
+        "episodes": episodes, "seed": seed, "latency": "measured" if latency_ms is None else f"fixed {latency_ms} ms",
+        "rows": rows,
+    }  # fmt: skip
