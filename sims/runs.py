@@ -32,14 +32,14 @@ def default_checkpoint(task: str) -> Path:
 def run(
     task: str = "push", policy: str = "planner", episodes: int = 50, seed: int = 1000,
     checkpoint: str | Path | None = None, mode: str = "sequential", video: str | None = None,
-    progress: bool = True, on_divergence: str = "fault", envs: int = 1, backend: str = "torch", gather: str = "all",
+    progress: bool = True, on_divergence: str = "fault", envs: int = 1, backend: str = "torch", gather: str = "auto",
     device: str = "cpu", **planner_kw: Any,
 ) -> dict[str, Any]:  # fmt: skip
     """Closed-loop episodes on seeds ``seed …``; returns the summary with per-episode records.
     ``tracking_error`` is the environment's own target error (the Panda and Pusher: the largest
     joint error in rad; Meta-World by its mocap: metres from the hand to its target).
     ``envs`` > 1: that many environments in worker processes, planned for in one batched call
-    (``sims.core.vector``; ``gather``: 'all' or 'ready', see ``run_many``); ``backend``: the
+    (``sims.core.vector``; ``gather``: 'all', 'ready' or 'auto', see ``VectorLoop``); ``backend``: the
     planner's, 'torch' or 'onnxruntime'; ``device``: where its torch networks run."""
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")

@@ -39,10 +39,10 @@ def key_list(text: str) -> tuple[str, ...]:
 BACKENDS = ("torch", "onnxruntime")
 DEVICES = ("cpu", "cuda", "auto")  # as odeplan.device, which the command line does not import (no torch)
 DEVICE_HELP = "where the networks run: cpu, cuda (a GPU), or auto (a GPU when torch sees one)"
-GATHER = ("all", "ready")
+GATHER = ("auto", "all", "ready")
 GATHER_HELP = (
     "plan once every environment waits (all: one call per replan) or for those that wait (ready: planning "
-    "overlaps physics, faster on CPU cores)"
+    "overlaps physics, faster on CPU cores); auto (default): ready on the CPU, all on a GPU"
 )
 
 

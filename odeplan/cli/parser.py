@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="robust, suite: environments in worker processes, planned in batches (1); "
                    "envs: the counts to time (1,8,32)")  # fmt: skip
     p.add_argument("--backend", choices=BACKENDS, default="torch", help="robust, envs: the planner's backend")
-    p.add_argument("--gather", choices=GATHER, default="all", help="robust --envs N: " + GATHER_HELP)
+    p.add_argument("--gather", choices=GATHER, default="auto", help="robust --envs N: " + GATHER_HELP)
     p.add_argument("--steps", type=positive_int, default=2000, help="tracker: control steps per repeat")
     p.add_argument("--repeats", type=positive_int, default=3, help="tracker: repeats")
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
@@ -270,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="environments in worker processes, planned for in one batched call (1: here)")  # fmt: skip
     p.add_argument("--backend", choices=BACKENDS, default="torch",
                    help="the planner's: torch, or onnxruntime (the onnx extra)")  # fmt: skip
-    p.add_argument("--gather", choices=GATHER, default="all", help="--envs N: " + GATHER_HELP)
+    p.add_argument("--gather", choices=GATHER, default="auto", help="--envs N: " + GATHER_HELP)
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)

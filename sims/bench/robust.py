@@ -31,7 +31,7 @@ def bench_robust(
     task: str = "push", policy: str = "planner", mode: str = "velocity", checkpoint: str | Path | None = None,
     disturbances: str | None = None, episodes: int = 50, seed: int = 1000, scale: float = 1.0,
     video_failures: str | Path | None = None, progress: bool = True, latency_ms: float | None = None,
-    envs: int = 1, backend: str = "torch", gather: str = "all",
+    envs: int = 1, backend: str = "torch", gather: str = "auto",
 ) -> dict[str, Any]:  # fmt: skip
     """The nominal run and one run per disturbance on seeds ``seed …`` (see the module docstring);
     ``latency_ms``: charge that compute time to every plan instead of the measured one; ``envs``

@@ -9,7 +9,8 @@ process waits until every busy worker is waiting for a plan, then plans for all 
 one batched call (``odeplan.Planner.plan_many``) and sends each its own. So physics runs on
 every core while the networks see batches of ``num_envs``. (``gather='ready'`` plans for
 whoever waits instead, so that planning overlaps physics: smaller batches, more episodes a
-minute on a CPU.)
+minute on a CPU; ``VectorLoop``'s 'auto' takes 'ready' for a planner on the CPU, 'all' on a
+GPU.)
 
 An episode depends only on its seed: each worker resets its environment, tracker and driver
 at every episode, so the same seeds give the same episodes whatever ``num_envs`` is. With a
@@ -228,7 +229,7 @@ class VectorLoop:
 
     def __init__(
         self, task: str, policy: str, checkpoint: Any = None, mode: str = "sequential", num_envs: int = 8,
-        image_size: int = 0, backend: str = "torch", on_divergence: str = "fault", gather: str = "all",
+        image_size: int = 0, backend: str = "torch", on_divergence: str = "fault", gather: str = "auto",
         device: str = "cpu", **planner_kw: Any,
     ) -> None:  # fmt: skip
         from sims.core.drivers import make_driver
@@ -240,13 +241,17 @@ class VectorLoop:
         if num_envs < 1:
             raise SimConfigError(f"num_envs must be >= 1, got {num_envs}")
         self.task, self.policy, self.num_envs = task, policy, num_envs
-        if gather not in GATHER:
-            raise SimConfigError(f"gather must be one of {GATHER}, got {gather!r}")
-        self.image_size, self.on_divergence, self.gather = image_size, on_divergence, gather
+        if gather not in (*GATHER, "auto"):
+            raise SimConfigError(f"gather must be one of {(*GATHER, 'auto')}, got {gather!r}")
+        self.image_size, self.on_divergence = image_size, on_divergence
         self.server: PlanServer | None = None
         if policy != "expert":
             driver, _ = make_driver(policy, None, checkpoint, mode, backend, device, **planner_kw)
             self.server = PlanServer(driver.planner)  # type: ignore[attr-defined]
+        if gather == "auto":  # a GPU wants whole batches; on CPU cores overlapping planning with physics pays
+            planner_device = getattr(self.server.planner, "device", None) if self.server is not None else None
+            gather = "all" if planner_device is not None and planner_device.type == "cuda" else "ready"
+        self.gather = gather
 
     def run(
         self, seeds: Sequence[int], disturbance: Disturbance | None = None,

@@ -45,7 +45,9 @@ def test_batched_plans_on_onnxruntime_give_exactly_the_episodes_of_one_environme
     one = run("push", "planner", 3, 1000, progress=False, backend="onnxruntime", **FIXED)
     from sims.runs import default_checkpoint
 
-    loop = VectorLoop("push", "planner", default_checkpoint("push"), "sequential", 3, backend="onnxruntime", **FIXED)
+    loop = VectorLoop(
+        "push", "planner", default_checkpoint("push"), "sequential", 3, backend="onnxruntime", gather="all", **FIXED
+    )
     results = loop.run(range(1000, 1003))
     got = [(r.seed, r.success, r.time_to_success, r.control_steps, r.tracking_error) for r in results]
     assert got == _outcomes(one)
@@ -109,3 +111,12 @@ def test_bad_settings_are_refused_before_any_worker_starts():
         run("push", "planner", 2, 1000, progress=False, envs=2, video="x.mp4")
     with pytest.raises(SimConfigError, match="open-loop"):
         VectorLoop("push", "open-loop", None)
+    with pytest.raises(SimConfigError, match="gather"):
+        VectorLoop("push", "expert", gather="sometimes")
+
+
+def test_plans_are_gathered_from_whoever_waits_on_the_cpu_by_default():
+    from sims.runs import default_checkpoint
+
+    assert VectorLoop("push", "bc", default_checkpoint("push"), num_envs=2).gather == "ready"
+    assert VectorLoop("push", "expert", num_envs=2).gather == "ready"
