@@ -3,10 +3,11 @@
 The same seeds run with one environment in the main process (``--envs 1``, the loop of
 ``odeplan run``) and then with N environments in worker processes, planned for in batches
 (``sims.core.vector``). Per N: episodes per minute of wall time, the speed-up over one
-environment, the success rate, the mean batch size of the plans and how many episodes
-equal their one-environment run exactly (the same control steps, success, time and tracking
-error, bit for bit), for plans gathered from every environment ('all') and from those ready
-('ready'). A fixed charged latency (``latency_ms``) keeps the episodes independent
+environment (timed before and after the others, their mean), the success rate, the mean
+batch size of the plans and how many episodes equal their one-environment run exactly (the
+same control steps, success, time and tracking error, bit for bit), for plans gathered from
+every environment ('all') and from those ready ('ready').
+A fixed charged latency (``latency_ms``) keeps the episodes independent
 of the machine's load; on ONNX Runtime they then match one environment exactly.
 """
 
@@ -56,7 +57,10 @@ def bench_envs(
     seeds = list(range(seed, seed + episodes))
     rows: dict[str, Any] = {}
     reference: list[EpisodeResult] | None = None
-    runs = [(1, "all")] + [(n, g) for n in sorted(set(envs) - {1}) for g in gathers]
+    # One environment first and again last: this machine's speed drifts by tens of per cent
+    # within minutes, so the speed-ups are against the mean of the two.
+    runs = [(1, "all")] + [(n, g) for n in sorted(set(envs) - {1}) for g in gathers] + [(1, "again")]
+    one_walls: list[float] = []
     for n, gather in runs:
         bar = tqdm(total=episodes, desc=f"{policy} {task} ×{n} {gather}", disable=not progress)
         start = time.perf_counter()
@@ -77,6 +81,12 @@ def bench_envs(
             batches = [] if loop.server is None else loop.server.batches
         wall = time.perf_counter() - start
         bar.close()
+        if n == 1:
+            one_walls.append(wall)
+            if reference is not None:  # the second baseline: its episodes are the first's
+                rows["1"]["wall_s_again"] = wall
+                rows["1"]["same_again"] = sum(_same(a, b) for a, b in zip(results, reference, strict=True))
+                continue
         reference = reference or results
         summary = summarise(results)
         rows["1" if n == 1 else f"{n} {gather}"] = {
@@ -88,7 +98,7 @@ def bench_envs(
             "mean_batch": float(np.mean(batches)) if batches else 1.0,
             "same_as_one_env": sum(_same(a, b) for a, b in zip(results, reference, strict=True)),
         }
-    one = rows["1"]["episodes_per_min"]
+    rows["1"]["episodes_per_min"] = one = episodes / float(np.mean(one_walls)) * 60.0
     for row in rows.values():
         row["speedup"] = row["episodes_per_min"] / one
     return {

@@ -81,13 +81,14 @@ class RemotePlanner(RecedingHorizon):
         return value
 
 
-def _worker(conn: Connection, spec: EpisodeSpec) -> None:
-    """A worker: one environment, episodes on the seeds it is sent until it is sent None."""
+def _worker(conn: Connection, spec: EpisodeSpec, inherited: Any = None) -> None:
+    """A worker: one environment, episodes on the seeds it is sent until it is sent None.
+    ``inherited``: the main process's environment, this worker's own copy after a fork."""
     from sims import registry
 
     env = None
     try:
-        env = registry.make_env(spec.task, image_size=spec.image_size)
+        env = inherited if inherited is not None else registry.make_env(spec.task, image_size=spec.image_size)
         if spec.policy == "expert":
             driver: Any = ExpertDriver(env)
         else:
@@ -164,10 +165,17 @@ def run_many(
     results: dict[int, EpisodeResult] = {}
     procs, busy, waiting, goals = [], {}, {}, {}
     finished = False
+    # Building a scene takes about 0.5 s: forked workers copy one made here instead of each
+    # building its own (not a camera's: a GL context does not survive a fork).
+    inherited = None
+    if ctx.get_start_method() == "fork" and spec.image_size == 0:
+        from sims import registry
+
+        inherited = registry.make_env(spec.task, image_size=0)
     try:
         for _ in range(min(num_envs, len(queue))):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, spec), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, spec, inherited), daemon=True)
             proc.start()
             child.close()
             procs.append(proc)
@@ -210,6 +218,8 @@ def run_many(
                 proc.join(timeout=5)
             if proc.is_alive():
                 proc.terminate()
+        if inherited is not None:
+            inherited.close()
     return [results[s] for s in seeds]
 
 
