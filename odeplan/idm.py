@@ -235,8 +235,7 @@ def plan_features(
             feats = torch.cat([s.flatten(1), goal.flatten(1)], dim=1)
             return feats, torch.empty(s.shape[0], 0, 1, 1, device=s.device)
         if config.mode == "velocity":
-            z_0 = model.encode(s, s)
-            c = model.encode_goal(goal, s)
+            z_0, c = model.encode_start(s, goal)
             tau = torch.full((s.shape[0],), float(shift), device=s.device)
             z = z_0
             if shift > 0:

@@ -110,8 +110,7 @@ class ODEWorld:
         self.model.check_tokens(s_0, "s_0")
         self.model.check_tokens(goal, "goal")
         with torch.inference_mode():
-            z_0 = self.model.encode(s_0, s_0)
-            c = self.model.encode_goal(goal, s_0)
+            z_0, c = self.model.encode_start(s_0, goal)
             if self.stepwise:
                 return self._discrete(z_0, c, taus)
             dense = self.method in ("euler", "midpoint", "rk4")

@@ -237,6 +237,14 @@ class PTFlow(nn.Module):
         overriding this method with an encoder that returns the same shape."""
         return self.encoder(goal, s_0)
 
+    def encode_start(self, s_0: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z_0 = f_dyn(s_0; s_0) and the goal condition c, in one pass of the encoder over both
+        when the goal is encoded like a state (a planner's every plan starts here)."""
+        if type(self).encode_goal is not PTFlow.encode_goal:  # an overriding goal encoder
+            return self.encode(s_0, s_0), self.encode_goal(goal, s_0)
+        z = self.encoder(torch.cat([s_0, goal]), torch.cat([s_0, s_0]))
+        return z[: s_0.shape[0]], z[s_0.shape[0] :]
+
     def decode(self, z: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
         """ŝ = g_dyn(z; s_0): (B, N, C)."""
         return self.decoder(z, s_0)

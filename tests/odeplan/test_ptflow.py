@@ -290,3 +290,23 @@ def test_kept_film_modulation_changes_nothing_and_follows_the_weights():
         after = model.velocity.kept_modulation(torch.full((1,), 0.05))
         assert not torch.equal(after[0], before[0])
         assert torch.equal(after[0], model.velocity.modulation(torch.full((1,), 0.05))[0])
+
+
+def test_the_start_of_a_plan_encodes_state_and_goal_in_one_pass_unless_the_goal_has_its_own_encoder():
+    model = small_model()
+    s, goal = torch.randn(4, *model.config.tokens), torch.randn(4, *model.config.tokens)
+    calls = []
+    model.encoder.register_forward_hook(lambda *_: calls.append(1))
+    with torch.inference_mode():
+        z_0, c = model.encode_start(s, goal)
+        assert len(calls) == 1
+        assert torch.allclose(z_0, model.encode(s, s), atol=1e-6)
+        assert torch.allclose(c, model.encode_goal(goal, s), atol=1e-6)
+
+    class Instructed(PTFlow):  # a goal that is not a state (a language instruction, say)
+        def encode_goal(self, goal: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+            return torch.zeros_like(self.encode(s_0, s_0))
+
+    other = Instructed(model.config)
+    with torch.inference_mode():
+        assert torch.equal(other.encode_start(s, goal)[1], torch.zeros(4, *other.encode(s, s).shape[1:]))
