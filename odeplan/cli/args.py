@@ -46,26 +46,24 @@ GATHER_HELP = (
 )
 
 
-def count_list(text: str) -> tuple[int, ...]:
-    """Comma-separated positive integers, e.g. ``1,8,32`` (environment counts)."""
+def _integers(text: str, least: int, what: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated counts, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated counts >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
+    if not values or min(values) < least:
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what} >= {least}, got {text!r}")
     return values
+
+
+def count_list(text: str) -> tuple[int, ...]:
+    """Comma-separated positive integers, e.g. ``1,8,32`` (environment counts)."""
+    return _integers(text, 1, "counts")
 
 
 def int_list(text: str) -> tuple[int, ...]:
     """Comma-separated non-negative integers, e.g. ``0,45`` (frame indices)."""
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated frame indices, got {text!r}") from None
-    if not values or min(values) < 0:
-        raise argparse.ArgumentTypeError(f"expected comma-separated frame indices >= 0, got {text!r}")
-    return values
+    return _integers(text, 0, "frame indices")
 
 
 def key_values(text: str) -> tuple[tuple[str, float], ...]:
