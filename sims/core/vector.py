@@ -122,8 +122,11 @@ class PlanServer:
         """One reply per request: ('plan', Plan) or ('error', why). Requests with different
         grid shifts (latency compensation) are planned in one call per shift."""
         replies: list[Any] = [None] * len(requests)
-        for shift in sorted({r[2] for r in requests}):
-            rows = [i for i, r in enumerate(requests) if r[2] == shift]
+        for i, goal in enumerate(goals):
+            if isinstance(goal, Exception):
+                replies[i] = ("error", f"unusable goal: {type(goal).__name__}: {goal}")
+        for shift in sorted({r[2] for i, r in enumerate(requests) if replies[i] is None}):
+            rows = [i for i, r in enumerate(requests) if r[2] == shift and replies[i] is None]
             try:
                 plans = self.planner.plan_many(
                     [requests[i][0] for i in rows], [goals[i] for i in rows], [requests[i][1] for i in rows], shift
@@ -187,7 +190,10 @@ def run_many(
                 msg = _receive(conn, busy[conn])
                 if msg[0] == "goal":
                     assert server is not None
-                    goals[conn] = server.goal(msg[1])
+                    try:
+                        goals[conn] = server.goal(msg[1])
+                    except Exception as err:  # this episode's plans fail and say why; the others go on
+                        goals[conn] = err
                 elif msg[0] == "plan":
                     waiting[conn] = msg[1:]
                 elif msg[0] == "done":

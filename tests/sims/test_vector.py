@@ -88,6 +88,19 @@ class _Failing:
         raise RuntimeError("the batch failed")
 
 
+class _NoGoal(_Failing):
+    """A planner that cannot read the goal it is given."""
+
+    def goal_tokens(self, goal):
+        raise ValueError("this goal lacks 'object_state'")
+
+
+def test_an_unusable_goal_fails_that_episodes_plans_not_the_run():
+    spec = EpisodeSpec("reach", "planner", period_s=0.125)
+    results = run_many(spec, [1000], 1, PlanServer(_NoGoal()))
+    assert results[0].faults > 0 and any("object_state" in m for m in results[0].fault_messages)
+
+
 def test_a_failing_plan_is_the_episodes_fault_and_the_run_goes_on():
     spec = EpisodeSpec("reach", "planner", period_s=0.125)
     results = run_many(spec, [1000, 1001], 2, PlanServer(_Failing()))
