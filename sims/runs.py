@@ -55,8 +55,8 @@ def run(
         if video:
             raise SimConfigError("--video records one environment: run it with --envs 1")
         kw = {"gather": gather, "device": device, **planner_kw}
-        results = _run_vector(task, policy, episodes, seed, checkpoint, mode, progress, on_divergence, envs,
-                              64 if camera else 0, backend, kw)  # fmt: skip
+        results, gather = _run_vector(task, policy, episodes, seed, checkpoint, mode, progress, on_divergence, envs,
+                                      64 if camera else 0, backend, kw)  # fmt: skip
     else:
         results = _run_one(task, policy, episodes, seed, checkpoint, mode, video, progress, on_divergence, camera,
                            backend, {"device": device, **planner_kw})  # fmt: skip
@@ -71,7 +71,8 @@ def run(
 def _run_vector(
     task: str, policy: str, episodes: int, seed: int, checkpoint: Any, mode: str, progress: bool,
     on_divergence: str, envs: int, image_size: int, backend: str, planner_kw: dict[str, Any],
-) -> list[EpisodeResult]:  # fmt: skip
+) -> tuple[list[EpisodeResult], str]:  # fmt: skip
+    """The episodes, and how their plans were gathered ('auto' resolved)."""
     from sims.core.vector import VectorLoop
 
     loop = VectorLoop(task, policy, checkpoint, mode, envs, image_size, backend, on_divergence, **planner_kw)
@@ -84,7 +85,7 @@ def _run_vector(
         bar.set_postfix(success=f"{sum(x.success for x in done)}/{len(done)}")
 
     try:
-        return loop.run(range(seed, seed + episodes), on_result=tick)
+        return loop.run(range(seed, seed + episodes), on_result=tick), loop.gather
     finally:
         bar.close()
 

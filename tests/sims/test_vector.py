@@ -33,7 +33,7 @@ def test_an_episode_depends_on_its_seed_alone():
 def test_experts_in_workers_give_the_episodes_of_one_environment():
     one = run("push", "expert", 3, 1000, progress=False)
     many = run("push", "expert", 3, 1000, progress=False, envs=2)
-    assert many["envs"] == 2
+    assert many["envs"] == 2 and many["gather"] == "ready"  # 'auto', resolved
     assert _outcomes(many) == _outcomes(one)
 
 
