@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -173,6 +174,10 @@ class VelocityField(nn.Module):
         self.fc2, self.film2 = nn.Linear(w, w), FiLM(w, top)
         self.fc3 = nn.Linear(w, flat)
         self.act = nn.SiLU()
+        # ``kept_modulation``'s store: plain attributes, not parameters or buffers
+        self._film = [*self.film1.parameters(), *self.film2.parameters()]
+        self._kept: dict[float, tuple[torch.Tensor, ...]] = {}
+        self._kept_version: tuple[Any, ...] = ()
 
     def modulation(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Both FiLM layers' (γ, β) at τ (B,): they depend on τ alone, so a solver that meets
@@ -184,18 +189,14 @@ class VelocityField(nn.Module):
         per τ and kept while the FiLM weights are unchanged: a planner meets the same grid at
         every replan. An in-place change of a weight (an optimiser step, ``load_state_dict``)
         bumps its version counter, which empties the store."""
-        film = self.__dict__.get("_film") or self.__dict__.setdefault(
-            "_film", [*self.film1.parameters(), *self.film2.parameters()]
-        )
-        version = (tau.device, tau.dtype, *(p._version for p in film))
-        kept: dict[float, tuple[torch.Tensor, ...]] = self.__dict__.setdefault("_kept", {})
-        if self.__dict__.get("_kept_version") != version:
-            kept.clear()
-            self.__dict__["_kept_version"] = version
+        version = (tau.device, tau.dtype, *(p._version for p in self._film))
+        if self._kept_version != version:
+            self._kept.clear()
+            self._kept_version = version
         key = float(tau[0])
-        found = kept.get(key)
+        found = self._kept.get(key)
         if found is None:
-            found = kept[key] = self.modulation(tau[:1])
+            found = self._kept[key] = self.modulation(tau[:1])
         return found
 
     def forward(
