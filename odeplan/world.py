@@ -75,8 +75,12 @@ class ODEWorld:
             from odeplan.backbones.images import load_recorded_backbone
 
             backbone = load_recorded_backbone(config["backbone"])
+        elif kind == "camera_state":
+            from odeplan.backbones.camera import load_camera_backbone
+
+            backbone = load_camera_backbone(config["backbone"], directory)
         else:
-            raise UsageError(f"unknown backbone kind {kind!r}; expected 'state', 'conv' or 'dinov2'")
+            raise UsageError(f"unknown backbone kind {kind!r}; expected 'state', 'camera_state', 'conv' or 'dinov2'")
         horizon = float(config["train"]["horizon_s"])
         objective = config["loss"].get("objective", "first_order")
         frame_tau = float(config.get("frame_s", 0.05)) / horizon

@@ -12,21 +12,29 @@ from tqdm import tqdm
 from odeplan.episode_writer import EpisodeWriter
 from sims import registry
 from sims.core.disturbances import make_disturbances
-from sims.core.drivers import POLICIES, ExpertDriver, Labelled, checkpoint_obs, make_driver, shipped_checkpoint
+from sims.core.drivers import (
+    POLICIES,
+    ExpertDriver,
+    Labelled,
+    checkpoint_image_size,
+    checkpoint_obs,
+    make_driver,
+    shipped_checkpoint,
+)  # fmt: skip
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.recording import record_demos
 from sims.core.video import write_video
 from sims.exceptions import MissingCheckpointError, SimConfigError
 
 
-def default_checkpoint(task: str) -> Path:
-    """The checkpoint odeplan ships for ``task``."""
+def default_checkpoint(task: str, obs: str = "state") -> Path:
+    """The checkpoint odeplan ships for ``task`` reading ``obs`` ('state' or 'pixels')."""
     name = registry.shipped_name(task)
     if name is None:
         raise MissingCheckpointError(
             f"odeplan ships no checkpoint for {task!r}: pass --checkpoint (world/, idm-*/, bc/)"
         )
-    return shipped_checkpoint(name)
+    return shipped_checkpoint(name, obs)
 
 
 def run(
@@ -51,14 +59,15 @@ def run(
     camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).name != "panda")
     if camera and not registry.has_camera(task):
         raise SimConfigError(f"{task} has no camera here: it runs state models only, without --video")
+    image_size = checkpoint_image_size(checkpoint) if checkpoint and obs_kind == "pixels" else 64 if camera else 0
     if envs > 1:
         if video:
             raise SimConfigError("--video records one environment: run it with --envs 1")
         kw = {"gather": gather, "device": device, **planner_kw}
         results, gather = _run_vector(task, policy, episodes, seed, checkpoint, mode, progress, on_divergence, envs,
-                                      64 if camera else 0, backend, kw)  # fmt: skip
+                                      image_size, backend, kw)  # fmt: skip
     else:
-        results = _run_one(task, policy, episodes, seed, checkpoint, mode, video, progress, on_divergence, camera,
+        results = _run_one(task, policy, episodes, seed, checkpoint, mode, video, progress, on_divergence, image_size,
                            backend, {"device": device, **planner_kw})  # fmt: skip
     return {
         "task": task, "policy": policy, "mode": mode if policy in ("planner", "open-loop") else None,
@@ -92,9 +101,9 @@ def _run_vector(
 
 def _run_one(
     task: str, policy: str, episodes: int, seed: int, checkpoint: Any, mode: str, video: str | None,
-    progress: bool, on_divergence: str, camera: bool, backend: str, planner_kw: dict[str, Any],
+    progress: bool, on_divergence: str, image_size: int, backend: str, planner_kw: dict[str, Any],
 ) -> list[EpisodeResult]:  # fmt: skip
-    env = registry.make_env(task, image_size=64 if camera else 0)  # state models need no camera
+    env = registry.make_env(task, image_size=image_size)  # state models need no camera
     results: list[EpisodeResult] = []
     try:
         extra: dict[str, Any] = {"decode": True} if video else {}

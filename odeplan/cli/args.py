@@ -83,6 +83,21 @@ def key_values(text: str) -> tuple[tuple[str, float], ...]:
     return tuple(pairs)
 
 
+def index_pairs(text: str) -> tuple[tuple[int, int], ...]:
+    """Comma-separated ``index:k`` pairs of integers, e.g. ``3:4`` (dimension 3 repeats every 2π/4)."""
+    pairs = []
+    for item in (i.strip() for i in text.split(",") if i.strip()):
+        a, _, b = item.partition(":")
+        try:
+            index, k = int(a), int(b)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected index:k pairs of integers, got {item!r} in {text!r}") from None
+        if index < 0 or k < 1:
+            raise argparse.ArgumentTypeError(f"expected index ≥ 0 and k ≥ 1, got {item!r}")
+        pairs.append((index, k))
+    return tuple(pairs)
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

@@ -99,13 +99,13 @@ def _bench_replan(args: argparse.Namespace) -> int:
     from odeplan.bench_replan import bench_checkpoint, bench_replan
     from odeplan.world import ODEWorld
     from sims import registry
-    from sims.core.drivers import checkpoint_obs
+    from sims.core.drivers import checkpoint_image_size
     from sims.runs import default_checkpoint, run
 
     quick = args.size == "ci"
     task = args.task or "push"
     checkpoint = args.checkpoint or default_checkpoint(task)
-    env = registry.make_env(task, image_size=64 if checkpoint_obs(checkpoint) == "pixels" else 0)
+    env = registry.make_env(task, image_size=checkpoint_image_size(checkpoint))
     try:
         observation = env.reset(args.seed)
         assert env.goal is not None

@@ -72,6 +72,24 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_camera(args: argparse.Namespace) -> int:
+    from odeplan.backbones.train_camera import train_camera
+
+    if args.shift < 0:
+        raise UsageError(f"--shift must be ≥ 0 pixels, got {args.shift}")
+    report = train_camera(
+        args.teacher, args.data, args.out, object_keys=args.object_keys, periodic=args.periodic, steps=args.steps,
+        batch=args.batch, lr=args.lr, seed=args.seed, shift=args.shift, brightness=args.brightness,
+        width=args.width, keypoints=args.keypoints, image_key=args.image_key, device=args.device,
+        progress=not args.quiet,
+    )  # fmt: skip
+    errors = zip(report["object_dims"], report["rms_error"], report["rms_error_copy_first_frame"], strict=True)
+    rows = [[d, f"{e:.4f}", f"{c:.4f}"] for d, e, c in errors]
+    print(table(rows, ["token dimension", "held-out RMS error (own units)", "holding the first frame"]))
+    print(f"{args.out}: a checkpoint folder that plans from camera frames ({report['train_seconds']:.0f} s)")
+    return 0
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     import torch
 

@@ -17,6 +17,7 @@ from odeplan.cli.args import (
     TASK_HELP,
     count_list,
     image_size_arg,
+    index_pairs,
     int_list,
     key_list,
     key_values,
@@ -36,9 +37,13 @@ from odeplan.cli.commands import (
     cmd_run,
     cmd_train,
     cmd_train_backbone,
+    cmd_train_camera,
     cmd_train_idm,
 )
 from odeplan.exceptions import OdeplanError, UsageError
+
+OBS_HELP = ("what the policy reads, choosing the shipped checkpoint: state (object poses from the simulator) or "
+            "pixels (camera frames and proprioception)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -101,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=positive_int, default=100, help="experts: seeds per task")
     p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget; replan: grid")
     p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state", help="robust, replan, envs: " + OBS_HELP)
     p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
     p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
     p.add_argument("--lr", type=positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
@@ -217,6 +223,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train_backbone)
 
+    p = sub.add_parser("train-camera", help="run a state checkpoint from camera frames: fit an object estimator")
+    p.add_argument("--teacher", required=True, help="the state checkpoint folder (world/, idm-<mode>/, bc/)")
+    p.add_argument("--data", required=True, nargs="+", help="HDF5 files with camera frames (collect --image-size)")
+    p.add_argument("--out", required=True, help="the camera checkpoint folder to write")
+    p.add_argument("--object-keys", type=key_list, default=("object_state",), help="the keys the frame replaces")
+    p.add_argument("--periodic", type=index_pairs, default=(), help="index:k, object dimensions repeating every 2π/k")
+    p.add_argument("--steps", type=positive_int, default=4000)
+    p.add_argument("--batch", type=positive_int, default=64)
+    p.add_argument("--lr", type=positive_float, default=1e-3)
+    p.add_argument("--width", type=positive_int, default=16, help="channels of the first convolutions")
+    p.add_argument("--keypoints", type=positive_int, default=32)
+    p.add_argument("--shift", type=int, default=0, help="random-shift augmentation [pixels]")
+    p.add_argument("--brightness", type=nonnegative_float, default=0.0, help="brightness augmentation [full scale]")
+    p.add_argument("--image-key", default="agentview_rgb")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_camera)
+
     p = sub.add_parser("eval", help="score a trained world model on held-out episodes (markdown table, JSON)")
     p.add_argument("--checkpoint", required=True, help="a run's checkpoint folder")
     p.add_argument("--data", required=True, help="HDF5 demonstrations; the last tenth is held out")
@@ -263,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=positive_int, default=50)
     p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")
     p.add_argument("--checkpoint", default=None, help="folder with world/, idm-<mode>/, bc/ (default: shipped)")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state", help=OBS_HELP)
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
     p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
     p.add_argument("--latency-ms", type=nonnegative_float, default=None, help=LATENCY_HELP)
@@ -289,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=positive_int, default=3)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-<mode>/ (default: shipped)")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state", help=OBS_HELP)
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity")
     p.add_argument("--video", default="runs/demo.mp4")
     p.add_argument("--json", default="runs/demo.json")
@@ -303,6 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "what", None) == "sim" and args.task is None:
         args.task = "push"
     try:
+        _checkpoint_for_obs(args)
         return int(args.func(args))
     except KeyboardInterrupt:
         print("interrupted; finished work was kept", file=sys.stderr)
@@ -312,6 +340,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"odeplan {args.command}: error: {err}", file=sys.stderr)
         return 2
+
+
+def _checkpoint_for_obs(args: argparse.Namespace) -> None:
+    """``--obs`` of run, demo and bench: the shipped checkpoint for it, or a check that the
+    checkpoint given reads what ``--obs`` says."""
+    if args.command not in ("run", "demo", "bench") or getattr(args, "policy", None) == "expert":
+        return
+    from sims.core.drivers import checkpoint_obs
+    from sims.runs import default_checkpoint
+
+    if args.checkpoint is None:
+        if args.obs != "state":
+            args.checkpoint = str(default_checkpoint(args.task or "push", args.obs))
+    elif args.obs == "pixels" and checkpoint_obs(args.checkpoint) != "pixels":
+        raise UsageError(f"--obs pixels, but the world model in {args.checkpoint} reads the state")
 
 
 def _user_error(err: Exception) -> bool:

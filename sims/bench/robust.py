@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from sims import registry
 from sims.core.disturbances import DEFAULT_SET, PIXEL_SET, Disturbance, NotApplicableError, make_disturbances
-from sims.core.drivers import POLICIES, checkpoint_obs, make_driver
+from sims.core.drivers import POLICIES, checkpoint_image_size, checkpoint_obs, make_driver
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.video import write_video
 from sims.exceptions import SimConfigError
@@ -51,7 +51,7 @@ def bench_robust(
     chosen = make_disturbances(disturbances, scale)  # bad names or scale: said before any model loads
     if envs > 1 and video_failures:
         raise SimConfigError("--video-failures records one environment: run it with --envs 1")
-    image_size = 64 if obs_kind == "pixels" else 0
+    image_size = 0 if checkpoint is None else checkpoint_image_size(checkpoint)
     env = registry.make_env(task, image_size=image_size)
     out: dict[str, Any] = {"task": task, "policy": policy, "mode": mode if policy != "expert" else None,
                            "checkpoint": str(checkpoint) if checkpoint else None, "seed": seed,

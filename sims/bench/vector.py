@@ -42,7 +42,7 @@ def bench_envs(
     """Episodes per minute for each N in ``envs``, with each way of gathering plans in
     ``gathers`` (``sims.core.vector.run_many``), on seeds ``seed …`` (see the module docstring)."""
     from sims import registry
-    from sims.core.drivers import checkpoint_obs, make_driver
+    from sims.core.drivers import checkpoint_image_size, make_driver
     from sims.core.loop import run_episode
     from sims.core.vector import VectorLoop
     from sims.runs import default_checkpoint
@@ -52,7 +52,7 @@ def bench_envs(
     task = registry.check_task(task)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
-    image_size = 64 if checkpoint is not None and checkpoint_obs(checkpoint) == "pixels" else 0
+    image_size = 0 if checkpoint is None else checkpoint_image_size(checkpoint)
     fixed: dict[str, Any] = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
     seeds = list(range(seed, seed + episodes))
     rows: dict[str, Any] = {}

@@ -164,6 +164,18 @@ def checkpoint_obs(checkpoint: str | Path) -> str:
     return "state" if json.loads(config.read_text())["backbone"].get("kind") == "state" else "pixels"
 
 
+def checkpoint_image_size(checkpoint: str | Path) -> int:
+    """The side [pixels] of the camera frames a checkpoint's world model reads; 0 for a state model."""
+    if checkpoint_obs(checkpoint) == "state":
+        return 0
+    world = Path(checkpoint) / "world"
+    backbone = json.loads((world / "config.json").read_text())["backbone"]
+    if backbone.get("kind") == "camera_state":
+        estimator = json.loads((world / str(backbone.get("estimator", "camera")) / "config.json").read_text())
+        return int(estimator["camera"]["image_size"])
+    return 64  # the image backbones (convolutional, DINOv2) are trained on 64×64 frames here
+
+
 def make_driver(
     policy: str, env: Any, checkpoint: str | Path | None, mode: str = "sequential", backend: str = "torch",
     device: str = "cpu", **planner_kw: Any,

@@ -1,0 +1,120 @@
+"""The camera backbone: a state checkpoint run from frames and proprioception."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from odeplan.backbones.camera import CameraConfig, ObjectEstimator
+from odeplan.exceptions import UsageError
+
+SHIPPED_PUSH = Path(__file__).resolve().parents[2] / "odeplan" / "checkpoints" / "push-state"
+
+
+@pytest.fixture(scope="module")
+def camera_checkpoint(tmp_path_factory):
+    """Five Push episodes at 32×32 and a short fit on the shipped Push state checkpoint."""
+    from odeplan.cli import main
+    from sims.runs import collect
+
+    root = tmp_path_factory.mktemp("camera")
+    collect("push", 5, root / "push.hdf5", image_size=32, progress=False)
+    args = ["train-camera", "--teacher", str(SHIPPED_PUSH), "--data", str(root / "push.hdf5"), "--out",
+            str(root / "ck"), "--periodic", "3:4", "--steps", "30", "--width", "8", "--keypoints", "8", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    return root
+
+
+def test_angles_with_a_symmetry_round_trip():
+    """The training targets of a yaw, read back, give the yaw modulo its symmetry (90°)."""
+    net = ObjectEstimator(CameraConfig(image_size=32, object_dims=(0, 1), periodic=((1, 4),)), np.array([0.1]),
+                          np.array([0.3]))  # fmt: skip
+    yaw = torch.tensor([0.0, 0.5, -0.7, 0.7 + np.pi / 2, 3.0])
+    tokens = torch.stack([torch.randn(5), (yaw - 0.1) / 0.3], dim=1)
+    back = net.decode_raw(net.raw_targets(tokens))
+    assert torch.allclose(back[:, 0], tokens[:, 0])
+    read = back[:, 1] * 0.3 + 0.1
+    wrapped = torch.remainder(read - yaw + np.pi / 4, np.pi / 2) - np.pi / 4
+    assert torch.allclose(wrapped, torch.zeros(5), atol=1e-5)
+    assert bool((read.abs() <= np.pi / 4 + 1e-6).all())
+
+
+def test_the_checkpoint_plans_from_frames_and_ignores_object_poses(camera_checkpoint):
+    from odeplan.planner import Planner
+    from odeplan.world import ODEWorld
+    from sims import registry
+    from sims.core.drivers import checkpoint_image_size, checkpoint_obs
+
+    ck = camera_checkpoint / "ck"
+    assert checkpoint_obs(ck) == "pixels" and checkpoint_image_size(ck) == 32
+    report = json.loads((ck / "camera_report.json").read_text())
+    assert len(report["rms_error"]) == 6 and all(np.isfinite(report["rms_error"]))
+    world = ODEWorld.load(ck / "world")
+    assert world.backbone.observed_keys == ("joint_states", "gripper_states", "ee_pos")
+    env = registry.make_env("push", image_size=32)
+    try:
+        obs = env.reset(1000)
+        goal = env.goal.observation()
+    finally:
+        env.close()
+    planner = Planner.load(ck / "world", ck / "idm-velocity")
+    planner.reset(goal)
+    targets = planner.plan(obs).targets
+    assert targets.shape[0] == 1 and np.isfinite(targets).all()
+    # the object poses the simulator still reports are never read ...
+    blind = {**obs, "object_state": obs["object_state"] + 0.3}
+    planner.reset({**goal, "object_state": goal["object_state"] - 0.2})
+    assert np.array_equal(planner.plan(blind).targets, targets)
+    # ... the frame is
+    s = world.tokens(obs)
+    dark = world.tokens({**obs, "agentview_rgb": obs["agentview_rgb"] // 4})
+    dims = world.backbone.object_dims
+    assert not torch.equal(s[..., dims], dark[..., dims])
+    assert torch.equal(s[..., world.backbone.proprio_dims], dark[..., world.backbone.proprio_dims])
+
+
+def test_bad_inputs_are_named(camera_checkpoint, tmp_path):
+    from odeplan.backbones.train_camera import train_camera
+    from odeplan.world import ODEWorld
+
+    ck = camera_checkpoint / "ck"
+    world = ODEWorld.load(ck / "world")
+    with pytest.raises(UsageError, match=r"\(B, 32, 32, 3\)"):
+        world.backbone.estimator(torch.zeros(1, 64, 64, 3, dtype=torch.uint8), torch.zeros(1, 12))
+    with pytest.raises(UsageError, match="agentview_rgb"):
+        world.tokens({"joint_states": np.zeros(7)})
+    with pytest.raises(UsageError, match="must read the state"):
+        train_camera(ck, [camera_checkpoint / "push.hdf5"], tmp_path / "again", steps=1, progress=False)
+    with pytest.raises(UsageError, match="periodic index 9"):
+        train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "x", periodic=[(9, 4)], steps=1,
+                     progress=False)  # fmt: skip
+    # an estimator swapped for another is refused, not silently used
+    copy = tmp_path / "ck"
+    import shutil
+
+    shutil.copytree(ck, copy)
+    weights = copy / "world" / "camera" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-4] + b"\0\0\0\0")
+    with pytest.raises(UsageError, match="not the one"):
+        ODEWorld.load(copy / "world")
+
+
+def test_obs_pixels_picks_or_checks_the_checkpoint(camera_checkpoint, capsys):
+    from odeplan.cli import main
+
+    # a state checkpoint named with --obs pixels is refused before anything runs
+    assert main(["run", "--obs", "pixels", "--checkpoint", str(SHIPPED_PUSH), "--episodes", "1", "--quiet"]) == 2
+    assert "reads the state" in capsys.readouterr().err
+    # a task with no shipped pixel checkpoint says so
+    assert main(["run", "--task", "gym:Pusher-v5", "--obs", "pixels", "--episodes", "1", "--quiet"]) == 2
+    assert "pixels checkpoint" in capsys.readouterr().err
+    # a camera checkpoint runs a closed-loop episode from frames
+    out = camera_checkpoint / "run.json"
+    assert main(["run", "--obs", "pixels", "--checkpoint", str(camera_checkpoint / "ck"), "--episodes", "1",
+                 "--mode", "velocity", "--latency-ms", "5", "--quiet", "--json", str(out)]) == 0  # fmt: skip
+    summary = json.loads(out.read_text())
+    assert summary["obs"] == "pixels" and summary["limit_violations"] == 0 and summary["diverged"] == 0
