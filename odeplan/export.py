@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from odeplan.backbones.camera import CameraStateBackbone
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
 from odeplan.idm import InverseDynamics, context_features, load_idm
@@ -71,11 +72,14 @@ def metadata(world: ODEWorld, idm: InverseDynamics, method: str, step: float) ->
     backbone = world.backbone
     if not isinstance(backbone, StateBackbone):
         raise UsageError("only state checkpoints can be exported for now: this one reads images")
+    camera = isinstance(backbone, CameraStateBackbone)
+    state = backbone.state if isinstance(backbone, CameraStateBackbone) else backbone
     cfg = idm.config
     return {
         "format": FORMAT,
         "mode": cfg.mode,
-        "state": backbone.state_dict(),
+        "state": state.state_dict(),
+        "reads_camera": camera,  # the graph takes tokens; the frame's estimator runs in torch
         "proprio_keys": list(cfg.proprio_keys),
         "layout": {
             "dim": idm.layout.dim,
@@ -91,7 +95,11 @@ def metadata(world: ODEWorld, idm: InverseDynamics, method: str, step: float) ->
 def export_planner(checkpoint: str | Path, mode: str, out: str | Path) -> Path:
     """Write the ONNX graph of ``checkpoint``'s head ``mode`` (``idm-<mode>/``, or ``bc``)
     with its metadata to ``out``; returns the path."""
-    return export_graph(*load_head(checkpoint, mode), out)
+    world, idm = load_head(checkpoint, mode)
+    if isinstance(world.backbone, CameraStateBackbone):
+        raise UsageError(f"{checkpoint} plans from camera frames; its frame estimator is not exported yet, and "
+                         "the graph alone would need the object poses a camera robot does not have")  # fmt: skip
+    return export_graph(world, idm, out)
 
 
 def load_head(checkpoint: str | Path, mode: str) -> tuple[ODEWorld, InverseDynamics]:

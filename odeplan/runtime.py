@@ -76,6 +76,9 @@ class OnnxPlanner(RecedingHorizon):
 
     def tokens(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
         """The normalised state as feature tokens (B, 1, C), as the checkpoint's backbone makes them."""
+        if self.meta.get("reads_camera"):
+            raise UsageError("this graph's world model reads camera frames, whose estimator is not in the graph: "
+                             "plan with odeplan's Planner(backend='onnxruntime') instead")  # fmt: skip
         x = _concat(observation, self.keys, "world model")
         if x.shape[-1] != self.mean.shape[0]:
             raise UsageError(f"state has {x.shape[-1]} dimensions, the model was fitted on {self.mean.shape[0]}")

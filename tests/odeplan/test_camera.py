@@ -118,3 +118,27 @@ def test_obs_pixels_picks_or_checks_the_checkpoint(camera_checkpoint, capsys):
                  "--mode", "velocity", "--latency-ms", "5", "--quiet", "--json", str(out)]) == 0  # fmt: skip
     summary = json.loads(out.read_text())
     assert summary["obs"] == "pixels" and summary["limit_violations"] == 0 and summary["diverged"] == 0
+
+
+def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, tmp_path):
+    """The graph takes the camera's tokens (the estimator runs in torch); the file export, whose
+    runtime would read the object poses, is refused."""
+    from odeplan.export import export_planner
+    from odeplan.planner import Planner
+    from sims import registry
+
+    ck = camera_checkpoint / "ck"
+    env = registry.make_env("push", image_size=32)
+    try:
+        obs = env.reset(1001)
+        goal = env.goal.observation()
+    finally:
+        env.close()
+    plans = []
+    for backend in ("torch", "onnxruntime"):
+        planner = Planner.load(ck / "world", ck / "idm-velocity", backend=backend)
+        planner.reset(goal)
+        plans.append(planner.plan(obs).targets)
+    assert np.abs(plans[0] - plans[1]).max() < 1e-4
+    with pytest.raises(UsageError, match="camera frames"):
+        export_planner(ck, "velocity", tmp_path / "p.onnx")
