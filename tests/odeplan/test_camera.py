@@ -24,7 +24,8 @@ def camera_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("camera")
     collect("push", 5, root / "push.hdf5", image_size=32, progress=False)
     args = ["train-camera", "--teacher", str(SHIPPED_PUSH), "--data", str(root / "push.hdf5"), "--out",
-            str(root / "ck"), "--periodic", "3:4", "--steps", "30", "--width", "8", "--keypoints", "8", "--quiet"]  # fmt: skip
+            str(root / "ck"), "--periodic", "3:4", "--steps", "30", "--width", "8", "--keypoints", "8",
+            "--quiet"]  # fmt: skip
     assert main(args) == 0
     return root
 
