@@ -43,7 +43,9 @@ class CameraConfig:
     feature maps read as image positions; hidden: the MLP's width; proprio_dims: how many
     proprioceptive token dimensions it reads; object_dims: the token dimensions it
     estimates (indices into the state token); periodic: (index into object_dims, k) for
-    angles repeating every 2π/k."""
+    angles repeating every 2π/k; reads_proprio: whether the MLP reads the proprioception beside
+    the keypoints (in demonstrations the hand is where the block is, a shortcut that does not
+    hold once a policy drives)."""
 
     image_size: int = 96
     width: int = 32
@@ -52,6 +54,7 @@ class CameraConfig:
     proprio_dims: int = 9
     object_dims: tuple[int, ...] = ()
     periodic: tuple[tuple[int, int], ...] = ()
+    reads_proprio: bool = True
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 512:
@@ -91,7 +94,7 @@ class ObjectEstimator(nn.Module):
         )  # fmt: skip
         self.log_temperature = nn.Parameter(torch.zeros(()))
         self.mlp = nn.Sequential(
-            nn.Linear(2 * config.keypoints + config.proprio_dims, config.hidden), nn.SiLU(),
+            nn.Linear(2 * config.keypoints + config.proprio_dims * config.reads_proprio, config.hidden), nn.SiLU(),
             nn.Linear(config.hidden, config.hidden), nn.SiLU(), nn.Linear(config.hidden, config.outputs),
         )  # fmt: skip
         n = len(config.periodic)
@@ -117,7 +120,8 @@ class ObjectEstimator(nn.Module):
         if frames.ndim != 4 or tuple(frames.shape[1:]) != (s, s, 3):
             raise UsageError(f"frames must be (B, {s}, {s}, 3) uint8, got shape {tuple(frames.shape)}")
         x = frames.permute(0, 3, 1, 2).float() / 127.5 - 1.0
-        return self.mlp(torch.cat([self.keypoints(x), proprio.float()], dim=1))
+        points = self.keypoints(x)
+        return self.mlp(torch.cat([points, proprio.float()], dim=1) if self.config.reads_proprio else points)
 
     def forward(self, frames: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         return self.decode_raw(self.raw(frames, proprio))

@@ -4,7 +4,8 @@ The estimator (``odeplan.backbones.camera``) is fitted on demonstration frames t
 object dimensions of the state tokens the teacher's state backbone gives for the same
 instant (and on each episode's goal image to the goal's). The output folder is a whole
 checkpoint: the teacher's world model with the camera backbone in place of its state
-one, its heads and behaviour cloning copied unchanged, and ``camera_report.json`` with
+one, its heads and behaviour cloning copied (the inputs that never varied in their
+demonstrations given unit std, ``unamplify_constant_inputs``), and ``camera_report.json`` with
 the held-out errors (every tenth episode is held out, the last when there are fewer than ten).
 """
 
@@ -98,7 +99,8 @@ def _augment(frames: torch.Tensor, rng: np.random.Generator, shift: int, brightn
 def train_camera(
     teacher: str | Path, data: Sequence[str | Path], out: str | Path, object_keys: Sequence[str] = ("object_state",),
     periodic: Sequence[tuple[int, int]] = (), steps: int = 4000, batch: int = 64, lr: float = 1e-3, seed: int = 0,
-    shift: int = 0, brightness: float = 0.0, width: int = 32, keypoints: int = 32, image_key: str = IMAGE_KEY,
+    shift: int = 0, brightness: float = 0.0, width: int = 32, keypoints: int = 32, reads_proprio: bool = True,
+    image_key: str = IMAGE_KEY,
     device: str = "cpu", progress: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Fit the estimator and write the camera checkpoint folder ``out``; returns the report.
@@ -117,7 +119,8 @@ def train_camera(
     train_idx, test_idx = np.flatnonzero(~held), np.flatnonzero(held)
     proprio = np.setdiff1d(np.arange(tokens.shape[1]), dims)
     config = CameraConfig(image_size=int(frames.shape[1]), width=width, keypoints=keypoints, proprio_dims=len(proprio),
-                          object_dims=dims, periodic=tuple((int(i), int(k)) for i, k in periodic))  # fmt: skip
+                          object_dims=dims, periodic=tuple((int(i), int(k)) for i, k in periodic),
+                          reads_proprio=reads_proprio)  # fmt: skip
     angles = np.array([dims[i] for i, _ in periodic], dtype=int)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -155,7 +158,8 @@ def train_camera(
     report = held_out_errors(net, state, frames, tokens, first, test_idx, periodic)
     report["prediction_16_frames"] = prediction_errors(teacher / "world", net, frames, tokens, episode, test_idx)
     report.update(steps=steps, batch=batch, lr=lr, seed=seed, shift=shift, brightness=brightness, width=width,
-                  keypoints=keypoints, frames_train=len(train_idx), frames_held_out=len(test_idx),
+                  keypoints=keypoints, reads_proprio=reads_proprio, frames_train=len(train_idx),
+                  frames_held_out=len(test_idx),
                   train_seconds=round(time.perf_counter() - start, 1), data=[str(d) for d in data],
                   teacher=str(teacher))  # fmt: skip
     _write_checkpoint(teacher, out, world_config, state, net, image_key, report)
@@ -235,6 +239,38 @@ def prediction_errors(
             "starts": len(s)}  # fmt: skip
 
 
+CONSTANT_STD = 1e-3  # the floor of a head's input std: an input at it never varied in the demonstrations
+
+
+def unamplify_constant_inputs(head_dir: Path) -> list[int]:
+    """Give a head's inputs that never varied in its demonstrations (std at the 1e-3 floor)
+    unit std; returns their indices.
+
+    Such an input is, in every training sample, its mean: the goal's block height, or a
+    goal's fingers. Standardised by 1e-3, a 0.2 mm error in an estimated goal height is 20
+    standard deviations, and the shipped Push heads then fail 17 of 20 choice seeds. With
+    unit std (the state tokens are already normalised) the head computes the same targets
+    where such an input equals its mean (nearly the same where it varied below the floor, as
+    the goal's hand height does within the goal IK's tolerance), and barely moves off it."""
+    from safetensors.torch import load_file, save_file
+
+    config_file, weights_file = head_dir / "config.json", head_dir / "model.safetensors"
+    config = json.loads(config_file.read_text())
+    weights = load_file(str(weights_file))
+    std = weights["in_std"]
+    constant = std <= CONSTANT_STD * (1 + 1e-4)
+    if not bool(constant.any()):
+        return []
+    std[constant] = 1.0
+    config["stats"]["in_std"] = std.tolist()
+    config["constant_inputs_unit_std"] = torch.nonzero(constant).flatten().tolist()
+    save_file(weights, str(weights_file.with_name("model.safetensors.tmp")))
+    weights_file.with_name("model.safetensors.tmp").replace(weights_file)
+    config_file.with_name("config.json.tmp").write_text(json.dumps(config, indent=2) + "\n")
+    config_file.with_name("config.json.tmp").replace(config_file)
+    return list(config["constant_inputs_unit_std"])
+
+
 def _write_checkpoint(
     teacher: Path, out: Path, world_config: dict[str, Any], state: StateBackbone, net: ObjectEstimator,
     image_key: str, report: dict[str, Any],
@@ -243,6 +279,7 @@ def _write_checkpoint(
     for head in sorted(p for p in teacher.iterdir() if p.is_dir() and p.name != "world"):
         shutil.rmtree(out / head.name, ignore_errors=True)
         shutil.copytree(head, out / head.name)
+        report.setdefault("constant_head_inputs", {})[head.name] = unamplify_constant_inputs(out / head.name)
     world = out / "world"
     world.mkdir(parents=True, exist_ok=True)
     shutil.copy2(teacher / "world" / "model.safetensors", world / "model.safetensors")

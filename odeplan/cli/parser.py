@@ -234,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--width", type=positive_int, default=16, help="channels of the first convolutions")
     p.add_argument("--keypoints", type=positive_int, default=32)
+    p.add_argument("--no-proprio", action="store_true", help="the estimator reads the frame alone")
     p.add_argument("--shift", type=int, default=0, help="random-shift augmentation [pixels]")
     p.add_argument("--brightness", type=nonnegative_float, default=0.0, help="brightness augmentation [full scale]")
     p.add_argument("--image-key", default="agentview_rgb")

@@ -143,3 +143,33 @@ def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, 
     assert np.abs(plans[0] - plans[1]).max() < 1e-4
     with pytest.raises(UsageError, match="camera frames"):
         export_planner(ck, "velocity", tmp_path / "p.onnx")
+
+
+def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
+    """The goal's block height is 0.02 m in every demonstration, so the shipped heads divide it by
+    their 1e-3 floor; the camera checkpoint's copies give it unit std. They plan nearly the same
+    from the true goal and barely move when the estimated height is 0.2 mm off."""
+    from odeplan.planner import Planner
+    from sims import registry
+
+    ck = camera_checkpoint / "ck"
+    env = registry.make_env("push", image_size=0)
+    try:
+        obs = env.reset(1002)
+        goal = env.goal.observation()
+    finally:
+        env.close()
+    moved = {**goal, "object_state": goal["object_state"] + np.array([0, 0, 2e-4, 0, 0, 0])}
+    change = {}
+    for name, head in (("shipped", SHIPPED_PUSH / "idm-velocity"), ("camera", ck / "idm-velocity")):
+        planner = Planner.load(SHIPPED_PUSH / "world", head)  # the same world model: the camera's is the teacher's
+        planner.reset(goal)
+        exact = planner.plan(obs).targets
+        planner.reset(moved)
+        change[name] = (exact, np.abs(planner.plan(obs).targets - exact).max())
+    same = np.abs(change["shipped"][0] - change["camera"][0]).max()
+    print(f"true goal: targets within {same:.2e}; 0.2 mm higher: {change['shipped'][1]:.3f} -> {change['camera'][1]:.4f}")
+    assert same < 5e-3  # the goal's hand height varied by the goal IK's tolerance, below the floor
+    assert change["camera"][1] < 0.05 * change["shipped"][1], change
+    config = json.loads((ck / "idm-velocity" / "config.json").read_text())
+    assert 18 + 14 in config["constant_inputs_unit_std"]  # the goal's block height (token 14 of 18)
