@@ -81,6 +81,22 @@ def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
     _clean(result)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(("task", "floor"), [("push", 0.75), ("pickplace", 0.875)])
+def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
+    """The shipped camera checkpoints: 96×96 frames and proprioception, no object pose read (over
+    50 choice seeds, velocity head: Push 0.92, PickPlace 1.00)."""
+    from sims.core.drivers import checkpoint_image_size, shipped_checkpoint
+
+    checkpoint = shipped_checkpoint(task, "pixels")
+    assert checkpoint_image_size(checkpoint) == 96
+    result = run(task, "planner", episodes=8, seed=1000, checkpoint=checkpoint, mode="velocity", progress=False,
+                 charged_latency_s=PANDA)  # fmt: skip
+    assert result["obs"] == "pixels"
+    assert result["success_rate"] >= floor, [e["success"] for e in result["episodes_detail"]]
+    _clean(result)
+
+
 def test_bench_replan_times_every_shipped_head_from_a_real_observation():
     """The figures themselves belong to ``odeplan bench replan``; here, that every head of the
     shipped Push checkpoint is timed per stage and batch, and that the numbers are coherent."""
