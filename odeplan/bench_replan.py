@@ -229,7 +229,7 @@ def bench_checkpoint(
     """Every head of a trained checkpoint (``idm-<mode>/``, ``bc/``) timed on one thread by
     ``time_checkpoint_head`` from a real observation and goal of its task; with ``onnx``,
     each head exported and timed again on ONNX Runtime (``odeplan.runtime``, numpy only
-    around the graph), in the same run."""
+    around the graph; a camera checkpoint's estimator stays in torch), in the same run."""
     from tqdm import tqdm
 
     root = Path(checkpoint)
@@ -258,9 +258,14 @@ def _time_onnx(
 ) -> dict[str, Any]:  # fmt: skip
     import tempfile
 
+    from odeplan.backbones.camera import CameraStateBackbone
     from odeplan.export import export_planner
     from odeplan.runtime import OnnxPlanner
 
+    planner = Planner.load(root / "world", root / head)
+    if isinstance(planner.world.backbone, CameraStateBackbone):  # the estimator in torch, the plan on the graph
+        planner = Planner.load(root / "world", root / head, backend="onnxruntime")
+        return time_checkpoint_head(planner, observation, goal, batches, repeats)
     with tempfile.TemporaryDirectory(prefix="odeplan-bench-") as folder:
         path = export_planner(root, head.removeprefix("idm-"), Path(folder) / "plan.onnx")
         return time_checkpoint_head(OnnxPlanner(path), observation, goal, batches, repeats)

@@ -168,7 +168,6 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
         planner.reset(moved)
         change[name] = (exact, np.abs(planner.plan(obs).targets - exact).max())
     same = np.abs(change["shipped"][0] - change["camera"][0]).max()
-    print(f"true goal: targets within {same:.2e}; 0.2 mm higher: {change['shipped'][1]:.3f} -> {change['camera'][1]:.4f}")
     assert same < 5e-3  # the goal's hand height varied by the goal IK's tolerance, below the floor
     assert change["camera"][1] < 0.05 * change["shipped"][1], change
     config = json.loads((ck / "idm-velocity" / "config.json").read_text())

@@ -85,7 +85,7 @@ def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
 @pytest.mark.parametrize(("task", "floor"), [("push", 0.75), ("pickplace", 0.875)])
 def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
     """The shipped camera checkpoints: 96×96 frames and proprioception, no object pose read (over
-    50 choice seeds, velocity head: Push 0.92, PickPlace 1.00)."""
+    50 choice seeds, velocity head: Push 0.92, PickPlace 1.00; 100 report seeds 0.89 and 1.00)."""
     from sims.core.drivers import checkpoint_image_size, shipped_checkpoint
 
     checkpoint = shipped_checkpoint(task, "pixels")
