@@ -15,6 +15,17 @@ from odeplan.exceptions import UsageError
 SHIPPED_PUSH = Path(__file__).resolve().parents[2] / "odeplan" / "checkpoints" / "push-state"
 
 
+def _push_observation(seed: int, image_size: int) -> tuple[dict, dict]:
+    """The first observation and the goal of a Push episode."""
+    from sims import registry
+
+    env = registry.make_env("push", image_size=image_size)
+    try:
+        return env.reset(seed), env.goal.observation()
+    finally:
+        env.close()
+
+
 @pytest.fixture(scope="module")
 def camera_checkpoint(tmp_path_factory):
     """Five Push episodes at 32×32 and a short fit on the shipped Push state checkpoint."""
@@ -47,7 +58,6 @@ def test_angles_with_a_symmetry_round_trip():
 def test_the_checkpoint_plans_from_frames_and_ignores_object_poses(camera_checkpoint):
     from odeplan.planner import Planner
     from odeplan.world import ODEWorld
-    from sims import registry
     from sims.core.drivers import checkpoint_image_size, checkpoint_obs
 
     ck = camera_checkpoint / "ck"
@@ -56,12 +66,7 @@ def test_the_checkpoint_plans_from_frames_and_ignores_object_poses(camera_checkp
     assert len(report["rms_error"]) == 6 and all(np.isfinite(report["rms_error"]))
     world = ODEWorld.load(ck / "world")
     assert world.backbone.observed_keys == ("joint_states", "gripper_states", "ee_pos")
-    env = registry.make_env("push", image_size=32)
-    try:
-        obs = env.reset(1000)
-        goal = env.goal.observation()
-    finally:
-        env.close()
+    obs, goal = _push_observation(1000, 32)
     planner = Planner.load(ck / "world", ck / "idm-velocity")
     planner.reset(goal)
     targets = planner.plan(obs).targets
@@ -126,15 +131,9 @@ def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, 
     runtime would read the object poses, is refused."""
     from odeplan.export import export_planner
     from odeplan.planner import Planner
-    from sims import registry
 
     ck = camera_checkpoint / "ck"
-    env = registry.make_env("push", image_size=32)
-    try:
-        obs = env.reset(1001)
-        goal = env.goal.observation()
-    finally:
-        env.close()
+    obs, goal = _push_observation(1001, 32)
     plans = []
     for backend in ("torch", "onnxruntime"):
         planner = Planner.load(ck / "world", ck / "idm-velocity", backend=backend)
@@ -150,15 +149,9 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
     their 1e-3 floor; the camera checkpoint's copies give it unit std. They plan nearly the same
     from the true goal and barely move when the estimated height is 0.2 mm off."""
     from odeplan.planner import Planner
-    from sims import registry
 
     ck = camera_checkpoint / "ck"
-    env = registry.make_env("push", image_size=0)
-    try:
-        obs = env.reset(1002)
-        goal = env.goal.observation()
-    finally:
-        env.close()
+    obs, goal = _push_observation(1002, 0)
     moved = {**goal, "object_state": goal["object_state"] + np.array([0, 0, 2e-4, 0, 0, 0])}
     change = {}
     for name, head in (("shipped", SHIPPED_PUSH / "idm-velocity"), ("camera", ck / "idm-velocity")):
