@@ -48,7 +48,7 @@ class CameraConfig:
     hold once a policy drives)."""
 
     image_size: int = 96
-    width: int = 32
+    width: int = 16
     keypoints: int = 32
     hidden: int = 256
     proprio_dims: int = 9

@@ -99,7 +99,7 @@ def _augment(frames: torch.Tensor, rng: np.random.Generator, shift: int, brightn
 def train_camera(
     teacher: str | Path, data: Sequence[str | Path], out: str | Path, object_keys: Sequence[str] = ("object_state",),
     periodic: Sequence[tuple[int, int]] = (), steps: int = 4000, batch: int = 64, lr: float = 1e-3, seed: int = 0,
-    shift: int = 0, brightness: float = 0.0, width: int = 32, keypoints: int = 32, reads_proprio: bool = True,
+    shift: int = 0, brightness: float = 0.0, width: int = 16, keypoints: int = 32, reads_proprio: bool = True,
     image_key: str = IMAGE_KEY,
     device: str = "cpu", progress: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
@@ -155,8 +155,9 @@ def train_camera(
         bar.close()
         log_file.close()
     net.eval().cpu()
-    report = held_out_errors(net, state, frames, tokens, first, test_idx, periodic)
-    report["prediction_16_frames"] = prediction_errors(teacher / "world", net, frames, tokens, episode, test_idx)
+    cam = camera_tokens(net, frames, tokens, test_idx)
+    report = held_out_errors(list(dims), state, cam, tokens, first, test_idx, periodic)
+    report["prediction_16_frames"] = prediction_errors(teacher / "world", cam, tokens, episode, test_idx)
     report.update(steps=steps, batch=batch, lr=lr, seed=seed, shift=shift, brightness=brightness, width=width,
                   keypoints=keypoints, reads_proprio=reads_proprio, frames_train=len(train_idx),
                   frames_held_out=len(test_idx),
@@ -166,20 +167,27 @@ def train_camera(
     return report
 
 
-def held_out_errors(
-    net: ObjectEstimator, state: StateBackbone, frames: np.ndarray, tokens: np.ndarray, first: np.ndarray,
-    idx: np.ndarray, periodic: Sequence[tuple[int, int]],
-) -> dict[str, Any]:  # fmt: skip
-    """RMS error per object dimension in its own units (angles modulo their symmetry), against
-    holding the episode's first frame (what a model that never looks again would use)."""
+def camera_tokens(net: ObjectEstimator, frames: np.ndarray, tokens: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``tokens`` with the object dimensions of rows ``idx`` estimated from their frames."""
     dims = list(net.config.object_dims)
     proprio = np.setdiff1d(np.arange(tokens.shape[1]), dims)
-    est = []
+    cam = tokens.copy()
     with torch.inference_mode():
         for chunk in np.array_split(idx, max(1, len(idx) // 256)):
-            est.append(net(torch.from_numpy(frames[chunk]), torch.from_numpy(tokens[chunk][:, proprio])).numpy())
+            est = net(torch.from_numpy(frames[chunk]), torch.from_numpy(tokens[chunk][:, proprio]))
+            cam[chunk[:, None], dims] = est.numpy()
+    return cam
+
+
+def held_out_errors(
+    dims: list[int], state: StateBackbone, cam: np.ndarray, tokens: np.ndarray, first: np.ndarray, idx: np.ndarray,
+    periodic: Sequence[tuple[int, int]],
+) -> dict[str, Any]:  # fmt: skip
+    """RMS error per object dimension ``dims`` of the camera's tokens ``cam`` in its own units
+    (angles modulo their symmetry), against holding the episode's first frame (what a model
+    that never looks again would use)."""
     phys = lambda t: t * state.std[dims] + state.mean[dims]  # noqa: E731
-    truth, guess, copy = phys(tokens[idx][:, dims]), phys(np.concatenate(est)), phys(tokens[first[idx]][:, dims])
+    truth, guess, copy = phys(tokens[idx][:, dims]), phys(cam[idx][:, dims]), phys(tokens[first[idx]][:, dims])
 
     def rms(a: np.ndarray) -> list[float]:
         err = a - truth
@@ -189,15 +197,15 @@ def held_out_errors(
         return [float(v) for v in np.sqrt(np.mean(err**2, axis=0))]
 
     return {"object_dims": dims, "rms_error": rms(guess), "rms_error_copy_first_frame": rms(copy),
-            "token_mse": float(np.mean((np.concatenate(est) - tokens[idx][:, dims]) ** 2))}  # fmt: skip
+            "token_mse": float(np.mean((cam[idx][:, dims] - tokens[idx][:, dims]) ** 2))}  # fmt: skip
 
 
 def prediction_errors(
-    world_dir: Path, net: ObjectEstimator, frames: np.ndarray, tokens: np.ndarray, episode: np.ndarray,
-    idx: np.ndarray, ahead: int = 16, every: int = 8,
+    world_dir: Path, cam: np.ndarray, tokens: np.ndarray, episode: np.ndarray, idx: np.ndarray, ahead: int = 16,
+    every: int = 8,
 ) -> dict[str, float]:  # fmt: skip
     """The teacher's world model predicting ``ahead`` frames from held-out starts (every
-    ``every`` frames) toward the episode's goal, from the camera's tokens and from the true
+    ``every`` frames) toward the episode's goal, from the camera's tokens ``cam`` and from the true
     state's: normalised state MSE of the decoded prediction against the true state then, and
     of holding the start (copying)."""
     from odeplan.solvers import integrate
@@ -205,14 +213,6 @@ def prediction_errors(
 
     world = ODEWorld.load(world_dir)
     model = world.model
-
-    dims = list(net.config.object_dims)
-    proprio = np.setdiff1d(np.arange(tokens.shape[1]), dims)
-    cam = tokens.copy()
-    with torch.inference_mode():
-        for chunk in np.array_split(idx, max(1, len(idx) // 256)):
-            est = net(torch.from_numpy(frames[chunk]), torch.from_numpy(tokens[chunk][:, proprio]))
-            cam[chunk[:, None], dims] = est.numpy()
     starts, goals = [], []
     for e in np.unique(episode[idx]):
         rows = idx[episode[idx] == e]
