@@ -320,7 +320,7 @@ def train_idm(
     n_proprio = dataset["proprio"].shape[1]
     stats = {
         "in_mean": x.mean(0).numpy(),
-        "in_std": x.std(0).clamp_min(1e-3).numpy(),
+        "in_std": torch.where(x.std(0) < 1e-3, 1.0, x.std(0)).numpy(),  # never varied: unit std, not amplified
         "out_mean": y.mean(0).numpy(),
         "out_std": y.std(0).clamp_min(1e-3).numpy(),
         "proprio_mean": dataset["proprio"].mean(0),

@@ -251,7 +251,8 @@ def unamplify_constant_inputs(head_dir: Path) -> list[int]:
     standard deviations, and the shipped Push heads then fail 17 of 20 choice seeds. With
     unit std (the state tokens are already normalised) the head computes the same targets
     where such an input equals its mean (nearly the same where it varied below the floor, as
-    the goal's hand height does within the goal IK's tolerance), and barely moves off it."""
+    the goal's hand height does within the goal IK's tolerance), and barely moves off it.
+    ``train-idm`` now gives such inputs unit std itself; this mends heads trained before."""
     from safetensors.torch import load_file, save_file
 
     config_file, weights_file = head_dir / "config.json", head_dir / "model.safetensors"

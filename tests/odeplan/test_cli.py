@@ -56,6 +56,9 @@ def test_collect_train_train_idm_run_chain(tmp_path):
         argv = ["train-idm", "--world", str(world / "checkpoint"), "--data", str(data), "--out", str(out)]
         assert main([*argv, "--mode", mode, "--steps", "20", "--quiet", "--device", "auto"]) == 0
         assert (out / "checkpoint" / "model.safetensors").exists()
+        # inputs that never varied (the goal's block height, its fingers) get unit std, not the floor
+        std = json.loads((out / "checkpoint" / "config.json").read_text())["stats"]["in_std"]
+        assert min(std) >= 1e-3 and 1.0 in std and 18 + 14 in [i for i, v in enumerate(std) if v == 1.0]
     ck = tmp_path / "ck"
     ck.mkdir()
     for name, src in (("world", world), ("idm-sequential", runs / "idm-sequential"), ("bc", runs / "bc")):
