@@ -127,7 +127,7 @@ def collect(
     task: str, episodes: int, out: str | Path, image_size: int = 64, seed: int = 0, keep_failures: bool = False,
     max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
     frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
-    mode: str = "velocity", disturbances: str | None = None,
+    mode: str = "velocity", disturbances: str | None = None, takeover: tuple[float, float] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
@@ -138,9 +138,16 @@ def collect(
     the learnt policy drives and the scripted expert's targets at the states it reaches are
     recorded (DAgger); every episode is kept, failed ones too, since their states are the point.
     ``disturbances`` (comma-separated names of ``sims.core.disturbances``): episode k meets the
-    (k mod n)-th of them, so the demonstrations show the expert recovering from each."""
+    (k mod n)-th of them, so the demonstrations show the expert recovering from each.
+    ``takeover`` (a, b) [s], with a learnt ``driver``: the expert takes control at a time drawn
+    uniformly in [a, b] for each seed and finishes the episode from the learner's states; those
+    episodes are demonstrations again, so failed ones are skipped unless ``keep_failures``."""
     if not (np.isfinite(target_noise) and target_noise >= 0):
         raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
+    if takeover is not None:
+        if driver == "expert":
+            raise SimConfigError("takeover hands control from a learnt driver to the expert: give driver planner or bc")
+        takeover = _takeover_window(takeover)
     task = registry.check_task(task)
     if image_size and not registry.has_camera(task):
         raise SimConfigError(f"{task} has no camera here: collect it with --image-size 0")
@@ -157,8 +164,10 @@ def collect(
             if driver not in ("planner", "bc"):
                 raise SimConfigError(f"driver must be 'expert', 'planner' or 'bc', got {driver!r}")
             learner, _ = make_driver(driver, env, checkpoint or default_checkpoint(task), mode)
-            acting, keep_failures = Labelled(learner, acting), True
+            acting, keep_failures = Labelled(learner, acting), keep_failures or takeover is None
             env_args["labelled"] = {"driver": driver, "mode": mode, "checkpoint": str(checkpoint or "shipped")}
+            if takeover is not None:
+                env_args["labelled"]["takeover_s"] = list(takeover)
         chosen = make_disturbances(disturbances) if disturbances else []
         if chosen:
             env_args["disturbances"] = [{"name": d.name, **d.describe()} for d in chosen]
@@ -166,9 +175,18 @@ def collect(
 
         def play(k: int) -> EpisodeResult:
             disturbance = chosen[k % len(chosen)] if chosen else None
+            if takeover is not None:
+                acting.takeover_s = float(np.random.default_rng([k, 11]).uniform(*takeover))
             return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance)
 
         desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
         return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc)
     finally:
         env.close()
+
+
+def _takeover_window(window: tuple[float, float]) -> tuple[float, float]:
+    a, b = (float(x) for x in window)
+    if not (np.isfinite(a) and np.isfinite(b) and 0 <= a <= b):
+        raise SimConfigError(f"takeover must be a window a:b of simulated seconds with 0 <= a <= b, got {window}")
+    return a, b

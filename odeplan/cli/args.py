@@ -128,6 +128,17 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+def window_arg(text: str) -> tuple[float, float]:
+    """'A:B' → (A, B), a window of seconds with 0 <= A <= B."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected a window A:B in seconds, got {text!r}")
+    a, b = (nonnegative_float(x) for x in parts)
+    if a > b:
+        raise argparse.ArgumentTypeError(f"the window {text!r} ends before it starts")
+    return a, b
+
+
 def image_size_arg(text: str) -> int:
     value = int(text)
     if value != 0 and not 16 <= value <= 1024:

@@ -28,6 +28,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         mode=args.mode,
         disturbances=args.disturbances,
+        takeover=args.takeover,
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "

@@ -26,6 +26,7 @@ from odeplan.cli.args import (
     positive_int,
     rate_arg,
     task_name,
+    window_arg,
 )
 from odeplan.cli.bench import cmd_bench
 from odeplan.cli.commands import (
@@ -75,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="--driver planner|bc: folder with world/, idm-<mode>/, bc/")
     p.add_argument("--disturbances", default=None, help="recoveries: episode k meets the (k mod n)-th of these")
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="--driver planner")
+    p.add_argument(
+        "--takeover",
+        type=window_arg,
+        default=None,
+        metavar="A:B",
+        help="--driver planner|bc: the expert takes control at a time drawn in [A, B] s and finishes the episode",
+    )
     p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)

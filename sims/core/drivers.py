@@ -104,10 +104,15 @@ class PlannerDriver:
 class Labelled:
     """One driver acts (``learner``), another labels (``labeller``, the scripted expert): the
     episode goes where the learner takes it and its recording holds the labeller's targets at
-    the states the learner reached (DAgger). Both are asked for a decision when due."""
+    the states the learner reached (DAgger). Both are asked for a decision when due.
 
-    def __init__(self, learner: Driver, labeller: Driver) -> None:
+    ``takeover_s`` [s of simulated time]: from then on the labeller acts too, so the episode
+    finishes as the expert would from wherever the learner had taken it (a demonstration that
+    passes through the learner's own states; its labels are the labeller's throughout)."""
+
+    def __init__(self, learner: Driver, labeller: Driver, takeover_s: float = float("inf")) -> None:
         self.learner, self.labeller = learner, labeller
+        self.takeover_s = takeover_s
         self.name = f"{learner.name} labelled by {labeller.name}"
 
     def reset(self, obs: dict[str, np.ndarray], goal: Goal) -> None:
@@ -124,7 +129,7 @@ class Labelled:
             self.learner.step(obs, time)
 
     def target(self, time: float) -> np.ndarray:
-        return self.learner.target(time)
+        return self.labeller.target(time) if time >= self.takeover_s else self.learner.target(time)
 
     def label(self, time: float) -> np.ndarray:
         return np.asarray(self.labeller.target(time), dtype=np.float64)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from odeplan.data import EpisodeReader
+from sims.exceptions import SimConfigError
 from sims.panda.experts import make_expert
 from sims.panda.loop_env import PandaLoop
 from sims.runs import collect
@@ -75,3 +76,34 @@ def test_dagger_labels_survive_a_delaying_disturbance(tmp_path):
     labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
     np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
     env.close()
+
+
+def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path):
+    """``takeover``: the learner drives until the handover, the expert finishes from the learner's
+    states; labels are the expert's throughout and the episode is a demonstration again."""
+    kw = {"image_size": 0, "seed": 20001, "progress": False, "driver": "bc", "disturbances": "displace"}
+    collect("pickplace", 1, tmp_path / "learner.hdf5", **kw)  # seed 20001: bc alone drops the displaced cube
+    collect("pickplace", 1, tmp_path / "taken.hdf5", takeover=(2.5, 2.5), **kw)
+    alone, taken = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in ("learner", "taken"))
+    assert taken.env_args["labelled"]["takeover_s"] == [2.5, 2.5]
+    a, b = alone.episode(0), taken.episode(0)
+    assert not a.success and b.success
+    # The same learner drove both until the handover (to 1 mrad before the cube moved at 2 s; after
+    # it, contacts grow the measured compute times' jitter), and the expert finished.
+    n, m = (int(np.sum(b.timestamps < t)) for t in (2.0, 2.5))
+    np.testing.assert_allclose(b.obs["joint_states"][:n], a.obs["joint_states"][:n], atol=1e-3)
+    np.testing.assert_allclose(b.obs["joint_states"][:m], a.obs["joint_states"][:m], atol=0.02)
+    env = PandaLoop("pickplace")
+    expert = make_expert(env.env)
+    expert.reset({k: v[0] for k, v in b.obs.items()})
+    labels = np.stack([expert.act({k: v[i] for k, v in b.obs.items()}) for i in range(len(b) - 1)])
+    np.testing.assert_allclose(b.actions[:-1], labels, atol=1e-12)
+    env.close()
+
+
+def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
+    with pytest.raises(SimConfigError, match="learnt driver"):
+        collect("push", 1, tmp_path / "x.hdf5", image_size=0, takeover=(1.0, 2.0))
+    with pytest.raises(SimConfigError, match="0 <= a <= b"):
+        collect("push", 1, tmp_path / "x.hdf5", image_size=0, driver="bc", takeover=(2.0, 1.0))
+    assert not (tmp_path / "x.hdf5").exists()
