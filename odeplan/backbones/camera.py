@@ -251,6 +251,36 @@ def load_camera_backbone(recorded: Mapping[str, Any], world_dir: str | Path) -> 
     return CameraStateBackbone(state, load_estimator(where), str(recorded.get("image_key", IMAGE_KEY)), digest)
 
 
+def rebase_estimator(net: ObjectEstimator, old: StateBackbone, new: StateBackbone) -> ObjectEstimator:
+    """A copy of ``net``, fitted to ``old``'s normalised tokens, that gives ``new``'s for the same
+    frames (a teacher retrained on other data normalises by other means and stds): the same
+    physical estimates, exactly, with no refitting. Both backbones must read the same keys."""
+    if list(old.keys) != list(new.keys) or old.mean.shape != new.mean.shape:
+        raise UsageError(f"the teachers read different states: {list(old.keys)} against {list(new.keys)}")
+    c = net.config
+    dims = np.asarray(c.object_dims)
+    periodic = {i for i, _ in c.periodic}
+    out = ObjectEstimator(c, new.mean[dims[[i for i, _ in c.periodic]]], new.std[dims[[i for i, _ in c.periodic]]])
+    out.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("angle_")}, strict=False)
+    with torch.no_grad():
+        last, first = out.mlp[-1], out.mlp[0]
+        assert isinstance(last, nn.Linear) and isinstance(first, nn.Linear)
+        for j, d in enumerate(dims):  # out_new = (out_old · σ_old + μ_old − μ_new) / σ_new
+            if j in periodic:  # cos kψ in radians: the same under any normalisation
+                continue
+            scale = float(old.std[d] / new.std[d])
+            last.weight[j] *= scale
+            last.bias[j] = last.bias[j] * scale + float((old.mean[d] - new.mean[d]) / new.std[d])
+        if c.reads_proprio:  # its proprioceptive inputs, read in the new normalisation
+            p = np.setdiff1d(np.arange(old.mean.shape[0]), dims)
+            k = 2 * c.keypoints
+            ratio = torch.as_tensor(new.std[p] / old.std[p], dtype=torch.float32)
+            shift = torch.as_tensor((new.mean[p] - old.mean[p]) / old.std[p], dtype=torch.float32)
+            first.bias.add_(first.weight[:, k:] @ shift)  # x_old = x_new · σ_new / σ_old + (μ_new − μ_old) / σ_old
+            first.weight[:, k:] *= ratio
+    return out.eval()
+
+
 def object_dims_of(state: StateBackbone, object_keys: Sequence[str]) -> tuple[int, ...]:
     """The token dimensions of ``object_keys`` in a state backbone."""
     groups = state.groups()

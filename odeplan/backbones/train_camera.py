@@ -28,7 +28,9 @@ from odeplan.backbones.camera import (
     CameraConfig,
     CameraStateBackbone,
     ObjectEstimator,
+    load_camera_backbone,
     object_dims_of,
+    rebase_estimator,
     save_estimator,
 )  # fmt: skip
 from odeplan.backbones.state import StateBackbone
@@ -100,11 +102,15 @@ def train_camera(
     teacher: str | Path, data: Sequence[str | Path], out: str | Path, object_keys: Sequence[str] = ("object_state",),
     periodic: Sequence[tuple[int, int]] = (), steps: int = 4000, batch: int = 64, lr: float = 1e-3, seed: int = 0,
     shift: int = 0, brightness: float = 0.0, width: int = 16, keypoints: int = 32, reads_proprio: bool = True,
-    image_key: str = IMAGE_KEY,
+    image_key: str = IMAGE_KEY, init: str | Path | None = None,
     device: str = "cpu", progress: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Fit the estimator and write the camera checkpoint folder ``out``; returns the report.
-    ``periodic``: (index into the object dimensions, k) for angles that repeat every 2π/k."""
+    ``periodic``: (index into the object dimensions, k) for angles that repeat every 2π/k.
+    ``init``: a camera checkpoint folder whose estimator starts the fit, rebased onto this
+    teacher's normalisation (``rebase_estimator``; its architecture and periodic dimensions
+    are kept, ``width``, ``keypoints``, ``reads_proprio`` and ``periodic`` are not read);
+    ``steps`` 0 then only rebases it, for a teacher retrained on other data."""
     teacher, out = Path(teacher), Path(out)
     world_config, state = _teacher_state(teacher)
     if state.sizes is None:  # a backbone saved before the widths were recorded: read them off the data
@@ -114,6 +120,12 @@ def train_camera(
     for i, _ in periodic:
         if not 0 <= i < len(dims):
             raise UsageError(f"periodic index {i} is outside the {len(dims)} object dimensions")
+    start_from = _init_estimator(Path(init), state) if init is not None else None
+    if start_from is not None:
+        periodic = start_from.config.periodic
+    if steps < (0 if start_from is not None else 1):
+        raise UsageError(f"steps must be ≥ {0 if start_from is not None else 1}"
+                         f"{'' if start_from is not None else ' without --init'}, got {steps}")  # fmt: skip
     frames, tokens, episode, first = camera_samples(data, state, image_key)
     held = episode % 10 == 9 if episode.max() >= 9 else episode == episode.max()  # every tenth, at least one
     train_idx, test_idx = np.flatnonzero(~held), np.flatnonzero(held)
@@ -124,11 +136,20 @@ def train_camera(
     angles = np.array([dims[i] for i, _ in periodic], dtype=int)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = ObjectEstimator(config, state.mean[angles], state.std[angles])
+    if start_from is not None:
+        wanted = (config.image_size, config.object_dims, config.proprio_dims)
+        have = (start_from.config.image_size, start_from.config.object_dims, start_from.config.proprio_dims)
+        if wanted != have:
+            raise UsageError(f"the estimator at {init} reads {have[0]}-pixel frames for token dimensions {have[1]} "
+                             f"({have[2]} proprioceptive); this teacher and data need {wanted}")  # fmt: skip
+        net, config = start_from, start_from.config
+        width, keypoints, reads_proprio = config.width, config.keypoints, config.reads_proprio
+    else:
+        net = ObjectEstimator(config, state.mean[angles], state.std[angles])
     dev = resolve_device(device)
-    net.to(dev)
+    net.to(dev).train()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.05)
     frames_t, tokens_t = torch.from_numpy(frames), torch.from_numpy(tokens)
     (out / "camera_train").mkdir(parents=True, exist_ok=True)
     log_file = (out / "camera_train" / "log.csv").open("w", newline="")
@@ -162,9 +183,19 @@ def train_camera(
                   keypoints=keypoints, reads_proprio=reads_proprio, frames_train=len(train_idx),
                   frames_held_out=len(test_idx),
                   train_seconds=round(time.perf_counter() - start, 1), data=[str(d) for d in data],
-                  teacher=str(teacher))  # fmt: skip
+                  teacher=str(teacher), init=str(init) if init is not None else None)  # fmt: skip
     _write_checkpoint(teacher, out, world_config, state, net, image_key, report)
     return report
+
+
+def _init_estimator(init: Path, state: StateBackbone) -> ObjectEstimator:
+    """The estimator of the camera checkpoint ``init``, rebased onto ``state``'s normalisation."""
+    config_file = init / "world" / "config.json"
+    recorded = json.loads(config_file.read_text())["backbone"] if config_file.exists() else {}
+    if recorded.get("kind") != "camera_state":
+        raise UsageError(f"--init must be a camera checkpoint folder (odeplan train-camera's --out); {init} is not")
+    old = load_camera_backbone(recorded, init / "world")
+    return rebase_estimator(old.estimator, old.state, state)
 
 
 def camera_tokens(net: ObjectEstimator, frames: np.ndarray, tokens: np.ndarray, idx: np.ndarray) -> np.ndarray:

@@ -82,7 +82,7 @@ def cmd_train_camera(args: argparse.Namespace) -> int:
         args.teacher, args.data, args.out, object_keys=args.object_keys, periodic=args.periodic, steps=args.steps,
         batch=args.batch, lr=args.lr, seed=args.seed, shift=args.shift, brightness=args.brightness,
         width=args.width, keypoints=args.keypoints, reads_proprio=not args.no_proprio, image_key=args.image_key,
-        device=args.device, progress=not args.quiet,
+        init=args.init, device=args.device, progress=not args.quiet,
     )  # fmt: skip
     errors = zip(report["object_dims"], report["rms_error"], report["rms_error_copy_first_frame"], strict=True)
     rows = [[d, f"{e:.4f}", f"{c:.4f}"] for d, e, c in errors]

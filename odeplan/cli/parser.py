@@ -237,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the camera checkpoint folder to write")
     p.add_argument("--object-keys", type=key_list, default=("object_state",), help="the keys the frame replaces")
     p.add_argument("--periodic", type=index_pairs, default=(), help="index:k, object dimensions repeating every 2π/k")
-    p.add_argument("--steps", type=positive_int, default=4000)
+    p.add_argument("--steps", type=int, default=4000, help="optimiser steps (0 with --init: rebase only)")
     p.add_argument("--batch", type=positive_int, default=64)
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--width", type=positive_int, default=16, help="channels of the first convolutions")
@@ -246,6 +246,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shift", type=int, default=0, help="random-shift augmentation [pixels]")
     p.add_argument("--brightness", type=nonnegative_float, default=0.0, help="brightness augmentation [full scale]")
     p.add_argument("--image-key", default="agentview_rgb")
+    p.add_argument(
+        "--init",
+        default=None,
+        help="a camera checkpoint whose estimator starts the fit, rebased onto --teacher (--steps 0: only that)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=DEVICES, default="cpu", help=DEVICE_HELP)
     p.add_argument("--quiet", action="store_true")

@@ -95,6 +95,11 @@ def test_bad_inputs_are_named(camera_checkpoint, tmp_path):
         world.tokens({"joint_states": np.zeros(7)})
     with pytest.raises(UsageError, match="must read the state"):
         train_camera(ck, [camera_checkpoint / "push.hdf5"], tmp_path / "again", steps=1, progress=False)
+    with pytest.raises(UsageError, match="must be a camera checkpoint"):
+        train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "y", init=SHIPPED_PUSH, steps=0,
+                     progress=False)  # fmt: skip
+    with pytest.raises(UsageError, match="without --init"):
+        train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "y", steps=0, progress=False)
     with pytest.raises(UsageError, match="periodic index 9"):
         train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "x", periodic=[(9, 4)], steps=1,
                      progress=False)  # fmt: skip
@@ -165,3 +170,51 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
     assert change["camera"][1] < 0.05 * change["shipped"][1], change
     config = json.loads((ck / "idm-velocity" / "config.json").read_text())
     assert 18 + 14 in config["constant_inputs_unit_std"]  # the goal's block height (token 14 of 18)
+
+
+def test_a_rebased_estimator_gives_the_same_object_poses_in_another_teachers_units():
+    """A teacher retrained on other data normalises by other means and stds; the rebased
+    estimator reads the same frames (and proprioception, in the new units) to the same metres
+    and radians, so a camera checkpoint follows its teacher without refitting."""
+    from odeplan.backbones.camera import rebase_estimator
+    from odeplan.backbones.state import StateBackbone
+
+    rng = np.random.default_rng(0)
+    keys, sizes = ("joint_states", "object_state"), (3, 4)
+    old, new = (StateBackbone(keys, rng.normal(0, 0.3, 7), rng.uniform(0.05, 2.0, 7), sizes) for _ in range(2))
+    dims = (3, 4, 5, 6)
+    config = CameraConfig(image_size=16, width=8, keypoints=4, hidden=16, proprio_dims=3, object_dims=dims,
+                          periodic=((3, 4),), reads_proprio=True)  # fmt: skip
+    torch.manual_seed(0)
+    net = ObjectEstimator(config, old.mean[[6]], old.std[[6]]).eval()
+    frames = torch.from_numpy(rng.integers(0, 256, (5, 16, 16, 3), dtype=np.uint8))
+    joints = rng.normal(0, 0.5, (5, 3)).astype(np.float32)
+
+    def metres(net: ObjectEstimator, state: StateBackbone) -> np.ndarray:
+        p = torch.from_numpy((joints - state.mean[:3]) / state.std[:3])
+        with torch.no_grad():
+            return net(frames, p).numpy() * state.std[list(dims)] + state.mean[list(dims)]
+
+    rebased = rebase_estimator(net, old, new)
+    np.testing.assert_allclose(metres(rebased, new), metres(net, old), atol=2e-5)
+    assert not np.allclose(metres(net, new), metres(net, old), atol=1e-2)  # not rebasing would move them
+    with pytest.raises(UsageError, match="different states"):
+        rebase_estimator(net, old, StateBackbone(("joint_states",), old.mean[:3], old.std[:3], (3,)))
+
+
+def test_init_with_no_steps_carries_an_estimator_over_to_a_teacher(camera_checkpoint, tmp_path):
+    """``train-camera --init CK --steps 0``: the estimator of CK, rebased onto --teacher, in a
+    new checkpoint with that teacher's world model and heads (here the same teacher: the same
+    tokens for the same frame)."""
+    from odeplan.cli import main
+    from odeplan.world import ODEWorld
+
+    ck = camera_checkpoint / "ck"
+    args = ["train-camera", "--teacher", str(SHIPPED_PUSH), "--data", str(camera_checkpoint / "push.hdf5"),
+            "--out", str(tmp_path / "again"), "--init", str(ck), "--steps", "0", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    obs, _ = _push_observation(1001, 32)
+    before, after = (ODEWorld.load(d / "world").tokens(obs) for d in (ck, tmp_path / "again"))
+    torch.testing.assert_close(after, before, atol=1e-5, rtol=0)
+    report = json.loads((tmp_path / "again" / "camera_report.json").read_text())
+    assert report["init"] == str(ck) and report["steps"] == 0
