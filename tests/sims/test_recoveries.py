@@ -12,6 +12,16 @@ from sims.panda.loop_env import PandaLoop
 from sims.runs import collect
 
 
+def _assert_expert_labels(task: str, episode) -> None:
+    """Every recorded target is what the scripted expert commands, fed the recorded observations."""
+    env = PandaLoop(task)
+    expert = make_expert(env.env)
+    expert.reset({k: v[0] for k, v in episode.obs.items()})
+    labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
+    np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
+    env.close()
+
+
 def test_dagger_collection_records_the_expert_at_the_states_the_learnt_policy_reaches(tmp_path):
     path = tmp_path / "dagger.hdf5"
     summary = collect("push", 2, path, image_size=0, seed=10000, progress=False, driver="bc")
@@ -19,20 +29,13 @@ def test_dagger_collection_records_the_expert_at_the_states_the_learnt_policy_re
     assert summary["episodes"] == 2 and reader.seeds == [10000, 10001]  # kept, failed or not
     assert reader.env_args["labelled"] == {"driver": "bc", "mode": "velocity", "checkpoint": "shipped"}
     episode = reader.episode(0)
-    # Every recorded target is what the expert commands, fed the observations the run recorded.
-    env = PandaLoop("push")
-    expert = make_expert(env.env)
-    first = {k: v[0] for k, v in episode.obs.items()}
-    expert.reset(first)
-    labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
-    np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
+    _assert_expert_labels("push", episode)
     # ... at states the behaviour-cloning head, not the expert, led the arm to.
     demo = tmp_path / "demo.hdf5"
     collect("push", 1, demo, image_size=0, seed=10000, progress=False, keep_failures=True)
     own = EpisodeReader(demo).episode(0)
     n = min(len(own), len(episode))
     assert np.abs(own.obs["joint_states"][:n] - episode.obs["joint_states"][:n]).max() > 0.01
-    env.close()
 
 
 def test_dart_on_a_panda_task_perturbs_what_is_executed_and_records_the_clean_expert(tmp_path):
@@ -45,12 +48,7 @@ def test_dart_on_a_panda_task_perturbs_what_is_executed_and_records_the_clean_ex
     np.testing.assert_array_equal(a.actions[0], b.actions[0])  # the same first decision
     assert np.abs(a.obs["joint_states"][1:10] - b.obs["joint_states"][1:10]).max() > 0.003  # executed elsewhere
     # The recorded targets are the expert's own for the states reached, not the noisy executed ones.
-    env = PandaLoop("push")
-    expert = make_expert(env.env)
-    expert.reset({k: v[0] for k, v in b.obs.items()})
-    labels = np.stack([expert.act({k: v[i] for k, v in b.obs.items()}) for i in range(len(b) - 1)])
-    np.testing.assert_allclose(b.actions[:-1], labels, atol=1e-12)
-    env.close()
+    _assert_expert_labels("push", b)
 
 
 def test_demonstrations_with_disturbances_show_the_expert_recovering(tmp_path):
@@ -69,13 +67,7 @@ def test_dagger_labels_survive_a_delaying_disturbance(tmp_path):
     """Late plans wrap the acting driver; the recording still holds the expert's labels."""
     path = tmp_path / "late.hdf5"
     collect("push", 1, path, image_size=0, seed=10600, progress=False, driver="bc", disturbances="late")
-    episode = EpisodeReader(path).episode(0)
-    env = PandaLoop("push")
-    expert = make_expert(env.env)
-    expert.reset({k: v[0] for k, v in episode.obs.items()})
-    labels = np.stack([expert.act({k: v[i] for k, v in episode.obs.items()}) for i in range(len(episode) - 1)])
-    np.testing.assert_allclose(episode.actions[:-1], labels, atol=1e-12)
-    env.close()
+    _assert_expert_labels("push", EpisodeReader(path).episode(0))
 
 
 def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path):
@@ -93,12 +85,7 @@ def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path
     n, m = (int(np.sum(b.timestamps < t)) for t in (2.0, 2.5))
     np.testing.assert_allclose(b.obs["joint_states"][:n], a.obs["joint_states"][:n], atol=1e-3)
     np.testing.assert_allclose(b.obs["joint_states"][:m], a.obs["joint_states"][:m], atol=0.02)
-    env = PandaLoop("pickplace")
-    expert = make_expert(env.env)
-    expert.reset({k: v[0] for k, v in b.obs.items()})
-    labels = np.stack([expert.act({k: v[i] for k, v in b.obs.items()}) for i in range(len(b) - 1)])
-    np.testing.assert_allclose(b.actions[:-1], labels, atol=1e-12)
-    env.close()
+    _assert_expert_labels("pickplace", b)
 
 
 def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
