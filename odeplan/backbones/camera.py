@@ -260,7 +260,8 @@ def rebase_estimator(net: ObjectEstimator, old: StateBackbone, new: StateBackbon
     c = net.config
     dims = np.asarray(c.object_dims)
     periodic = {i for i, _ in c.periodic}
-    out = ObjectEstimator(c, new.mean[dims[[i for i, _ in c.periodic]]], new.std[dims[[i for i, _ in c.periodic]]])
+    angles = dims[[i for i, _ in c.periodic]]
+    out = ObjectEstimator(c, new.mean[angles], new.std[angles])
     out.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("angle_")}, strict=False)
     with torch.no_grad():
         last, first = out.mlp[-1], out.mlp[0]

@@ -123,9 +123,8 @@ def train_camera(
     start_from = _init_estimator(Path(init), state) if init is not None else None
     if start_from is not None:
         periodic = start_from.config.periodic
-    if steps < (0 if start_from is not None else 1):
-        raise UsageError(f"steps must be ≥ {0 if start_from is not None else 1}"
-                         f"{'' if start_from is not None else ' without --init'}, got {steps}")  # fmt: skip
+    if steps < 0 or (steps == 0 and start_from is None):
+        raise UsageError(f"steps must be ≥ 1 (0 only with --init, which then just rebases), got {steps}")
     frames, tokens, episode, first = camera_samples(data, state, image_key)
     held = episode % 10 == 9 if episode.max() >= 9 else episode == episode.max()  # every tenth, at least one
     train_idx, test_idx = np.flatnonzero(~held), np.flatnonzero(held)

@@ -98,7 +98,7 @@ def test_bad_inputs_are_named(camera_checkpoint, tmp_path):
     with pytest.raises(UsageError, match="must be a camera checkpoint"):
         train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "y", init=SHIPPED_PUSH, steps=0,
                      progress=False)  # fmt: skip
-    with pytest.raises(UsageError, match="without --init"):
+    with pytest.raises(UsageError, match="0 only with --init"):
         train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "y", steps=0, progress=False)
     with pytest.raises(UsageError, match="periodic index 9"):
         train_camera(SHIPPED_PUSH, [camera_checkpoint / "push.hdf5"], tmp_path / "x", periodic=[(9, 4)], steps=1,
