@@ -10,17 +10,20 @@ when it is installed (the ``ode`` extra).
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from odeplan.exceptions import UsageError
 
 Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-"""v(z, τ): z (B, D), τ (B,) → dz/dτ (B, D)."""
+"""v(z, τ): z (B, D), τ (B,) → dz/dτ (B, D). The fixed-step solvers pass τ as (1,), one time
+for every row, which a field broadcasts (and an exported graph then holds as a constant)."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,13 @@ class Tableau:
     @property
     def stages(self) -> int:
         return len(self.b)
+
+    @functools.cached_property
+    def plan(self) -> tuple[tuple[tuple[float, tuple[tuple[int, float], ...]], ...], tuple[tuple[int, float], ...]]:
+        """The nonzero entries: per stage (c_i, ((j, a_ij), …)), then ((i, b_i), …)."""
+        stages = tuple((c, tuple((j, a) for j, a in enumerate(row[:i]) if a)) for i, (c, row) in enumerate(
+            zip(self.c, self.a, strict=True)))  # fmt: skip
+        return stages, tuple((i, b) for i, b in enumerate(self.b) if b)
 
 
 TABLEAUS: dict[str, Tableau] = {
@@ -63,16 +73,18 @@ def rk_step(
     """One step of size h (may be negative) from (z, τ); z (B, D), τ (B,). ``k1``: the field at
     (z, τ) when the caller has it already (its first stage)."""
     ks: list[torch.Tensor] = [] if k1 is None else [k1]
-    for i in range(len(ks), tableau.stages):
+    stages, weights = tableau.plan
+    times = {0.0: tau}  # each stage's τ, once per node (RK4's two mid-step stages share theirs)
+    for c, row in stages[len(ks) :]:
         zi = z
-        for j in range(i):
-            if tableau.a[i][j] != 0.0:
-                zi = zi + (h * tableau.a[i][j]) * ks[j]
-        ks.append(field(zi, tau + tableau.c[i] * h))
+        for j, a in row:
+            zi = torch.add(zi, ks[j], alpha=h * a)  # one operation: z + (h a_ij) k_j
+        if c not in times:
+            times[c] = tau + c * h
+        ks.append(field(zi, times[c]))
     out = z
-    for bi, k in zip(tableau.b, ks, strict=True):
-        if bi != 0.0:
-            out = out + (h * bi) * k
+    for i, b in weights:
+        out = torch.add(out, ks[i], alpha=h * b)
     return out
 
 
@@ -122,14 +134,13 @@ def integrate(
         tableau = TABLEAUS[method]
         if dense:
             return _dense(field, z0, grid, tableau, step)
-        batch = z0.shape[0]
         out = [z0]
         z = z0
         for t0, t1 in itertools.pairwise(grid):
             n = max(1, math.ceil(abs(t1 - t0) / step - 1e-9))
             h = (t1 - t0) / n
             for k in range(n):
-                tau = torch.full((batch,), t0 + k * h, dtype=z0.dtype, device=z0.device)
+                tau = torch.full((1,), t0 + k * h, dtype=z0.dtype, device=z0.device)
                 z = rk_step(field, z, tau, h, tableau)
             out.append(z)
         return torch.stack(out)
@@ -154,23 +165,34 @@ def _dense(field: Field, z0: torch.Tensor, grid: list[float], tableau: Tableau, 
     """Steps of ``step`` across the whole grid, and every output between two steps by cubic
     Hermite interpolation of the states and their derivatives at the step ends (third-order
     accurate between steps, exact at them): many output times cost no extra evaluations."""
-    batch = z0.shape[0]
     span = grid[-1] - grid[0]
     n = max(1, math.ceil(abs(span) / step - 1e-9))
     h = span / n
-    knots = [grid[0] + k * h for k in range(n + 1)]
+    knots = torch.tensor([grid[0] + k * h for k in range(n + 1)], dtype=z0.dtype, device=z0.device)
     zs, fs = [z0], []
     z = z0
     for k in range(n):
-        tau = torch.full((batch,), knots[k], dtype=z0.dtype, device=z0.device)
+        tau = knots[k : k + 1]
         fs.append(field(z, tau))
         z = rk_step(field, z, tau, h, tableau, k1=fs[-1])  # the Hermite derivative is RK's first stage
         zs.append(z)
-    fs.append(field(z, torch.full((batch,), knots[-1], dtype=z0.dtype, device=z0.device)))
-    out = []
-    for t in grid:
+    fs.append(field(z, knots[n:]))
+    # every output is a fixed combination of the knots' states and derivatives: one product
+    weights = torch.from_numpy(_hermite_weights(tuple(grid), n, h)).to(dtype=z0.dtype, device=z0.device)
+    ends = torch.cat([torch.stack(zs), torch.stack(fs)]).flatten(1)  # (2(n + 1), B·D)
+    return (weights @ ends).view(len(grid), *z0.shape)
+
+
+@functools.lru_cache(maxsize=64)
+def _hermite_weights(grid: tuple[float, ...], n: int, h: float) -> np.ndarray:
+    """(T, 2(n + 1)): output t of the grid as weights on the n + 1 knots' states, then on
+    their derivatives, of the cubic Hermite interpolant between its two knots (a planner
+    asks for the same grid at every plan, so these are computed once; kept as numpy, since a
+    tensor kept across calls could be a graph tracer's placeholder; read, never written)."""
+    w = np.zeros((len(grid), 2 * (n + 1)))
+    for i, t in enumerate(grid):
         k = min(n - 1, max(0, int((t - grid[0]) / h))) if h != 0 else 0
-        u = (t - knots[k]) / h if h != 0 else 0.0
-        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
-        out.append(h00 * zs[k] + h10 * h * fs[k] + h01 * zs[k + 1] + h11 * h * fs[k + 1])
-    return torch.stack(out)
+        u = (t - (grid[0] + k * h)) / h if h != 0 else 0.0
+        w[i, k], w[i, k + 1] = 2 * u**3 - 3 * u**2 + 1, -2 * u**3 + 3 * u**2
+        w[i, n + 1 + k], w[i, n + 2 + k] = (u**3 - 2 * u**2 + u) * h, (u**3 - u**2) * h
+    return w

@@ -119,7 +119,8 @@ class ODEWorld:
                 return self._discrete(z_0, c, taus)
             dense = self.method in ("euler", "midpoint", "rk4")
             field = self.model.field(z_0, c, reuse=True)
-            z = integrate(field, z_0.flatten(1), taus, self.method, self.step, dense=dense)
+            # z_0 is f_dyn's layer norm of the finite tokens checked above: no need to check it
+            z = integrate(field, z_0.flatten(1), taus, self.method, self.step, dense=dense, check_values=False)
         return z.view(z.shape[0], *z_0.shape)
 
     def _discrete(self, z_0: torch.Tensor, c: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
