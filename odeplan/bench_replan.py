@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
 from odeplan.idm import TARGET_DIM, IDMConfig, InverseDynamics
 from odeplan.planner import Planner, PlannerConfig
-from odeplan.ptflow import ModelConfig, PTFlow
+from odeplan.ptflow import ModelConfig, PTFlow, inference
 from odeplan.world import ODEWorld
 
 HORIZON_S = 2.5
@@ -144,26 +145,52 @@ def bench_replan(
 
 
 class NetworkClock:
-    """Wall time spent inside the given modules' forward passes (forward hooks), so that the
-    rest of a plan's time can be told apart: Python, tensor glue and the framework."""
+    """Wall time spent inside the networks' evaluations, so that the rest of a plan's time can
+    be told apart: Python, tensor glue and the framework. The modules' forward passes are
+    timed by hooks, and the inference forms a plan calls instead of some of them
+    (``odeplan.ptflow.inference``: f_dyn's, v_θ's evaluations, the head's) by wrappers put in
+    place until ``close``; a span inside another (a form inside its module's forward) counts
+    once."""
 
     def __init__(self, modules: list[torch.nn.Module]) -> None:
         self.seconds = 0.0
-        self._start: dict[int, float] = {}
+        self._depth, self._start = 0, 0.0
         self.handles = []
         for m in modules:
-            self.handles.append(m.register_forward_pre_hook(self._enter))
-            self.handles.append(m.register_forward_hook(self._leave))
+            self.handles.append(m.register_forward_pre_hook(lambda *_: self._enter()))
+            self.handles.append(m.register_forward_hook(lambda *_: self._leave()))
+        self._originals = {name: getattr(inference, name) for name in ("encode", "head_targets", "frozen_field")}
+        if modules:
+            inference.encode = self._timed(self._originals["encode"])
+            inference.head_targets = self._timed(self._originals["head_targets"])
+            make_field = self._originals["frozen_field"]
+            inference.frozen_field = lambda *a, **k: self._timed(make_field(*a, **k))
 
-    def _enter(self, module: torch.nn.Module, _: Any) -> None:
-        self._start[id(module)] = time.perf_counter()
+    def _enter(self) -> None:
+        if self._depth == 0:
+            self._start = time.perf_counter()
+        self._depth += 1
 
-    def _leave(self, module: torch.nn.Module, _: Any, __: Any) -> None:
-        self.seconds += time.perf_counter() - self._start.pop(id(module))
+    def _leave(self) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            self.seconds += time.perf_counter() - self._start
+
+    def _timed(self, function: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            self._enter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self._leave()
+
+        return timed
 
     def close(self) -> None:
         for h in self.handles:
             h.remove()
+        for name, function in self._originals.items():
+            setattr(inference, name, function)
 
 
 def _networks(planner: Planner) -> list[torch.nn.Module]:

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from odeplan import checkpoint
 from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
+from odeplan.ptflow import inference
 from odeplan.world import ODEWorld
 
 MODES = ("sequential", "single", "velocity", "bc")
@@ -193,8 +194,10 @@ class InverseDynamics(nn.Module):
     def targets(self, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
         """Targets in physical units (B, n + 1, dim); ``reference`` (B, relative_dims) what the
         relative part is measured from (the current joint positions for the default layout)."""
-        y = self.forward(x) * self.out_std + self.out_mean
+        if torch.is_inference_mode_enabled():  # the same targets in fewer operations
+            return inference.head_targets(self, x, reference)
         k = self.layout.relative_dims
+        y = self.forward(x) * self.out_std + self.out_mean
         return torch.cat([y[..., :k] + reference.unsqueeze(1), y[..., k:]], dim=-1)
 
     def stats(self) -> dict[str, list[float]]:
@@ -236,12 +239,10 @@ def plan_features(
             return feats, torch.empty(s.shape[0], 0, 1, 1, device=s.device)
         if config.mode == "velocity":
             z_0, c = model.encode_start(s, goal)
-            tau = torch.full((s.shape[0],), float(shift), device=s.device)
-            z = z_0
-            if shift > 0:
-                z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1]
-            v = model.velocity(z, tau, z_0, c, model.velocity.kept_modulation(tau))
-            return with_observation(torch.cat([z.flatten(1), v.flatten(1)], dim=1)), z.unsqueeze(1)
+            tau = torch.full((1,), float(shift), device=s.device)  # one τ for every row
+            z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1] if shift > 0 else z_0
+            v = inference.frozen_field(model.velocity, z_0, c)(z.flatten(1), tau)
+            return with_observation(torch.cat([z.flatten(1), v], dim=1)), z.unsqueeze(1)
         taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
         points = [0.0, shift, *(shift + taus)] if shift > 0 else [0.0, *taus]
         z = world.latents(s, goal, torch.tensor(points, dtype=torch.float32))  # (L, B, K, D)

@@ -18,7 +18,8 @@ goal condition c (B, K, D) (the goal encoded like a state); τ (B,) normalised t
   on the frame grid cannot constrain v between frames.
 
 Attention is written with plain tensor operations so that ``torch.func.jvp`` and
-double backward go through it.
+double backward go through it. In inference mode f_dyn and the planner's field run their
+inference forms (``odeplan.ptflow.inference``): the same values in fewer operations.
 """
 
 from __future__ import annotations
@@ -26,12 +27,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 
 from odeplan.exceptions import UsageError
+from odeplan.ptflow import inference
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,8 @@ class DynamicsEncoder(nn.Module):
         self.norm = nn.LayerNorm(d, elementwise_affine=False)
 
     def forward(self, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+        if torch.is_inference_mode_enabled():  # the same z in fewer operations
+            return inference.encode(self, s_t, s_0)
         context = self.embed(s_t) + self.position + self.frame[0]
         if self.decoupled:
             context = torch.cat([context, self.embed(s_0) + self.position + self.frame[1]], dim=1)
@@ -174,40 +177,23 @@ class VelocityField(nn.Module):
         self.fc2, self.film2 = nn.Linear(w, w), FiLM(w, top)
         self.fc3 = nn.Linear(w, flat)
         self.act = nn.SiLU()
-        # ``kept_modulation``'s store: plain attributes, not parameters or buffers
-        self._film = [*self.film1.parameters(), *self.film2.parameters()]
-        self._kept: dict[float, tuple[torch.Tensor, ...]] = {}
-        self._kept_version: tuple[Any, ...] = ()
 
     def modulation(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Both FiLM layers' (γ, β) at τ (B,): they depend on τ alone, so a solver that meets
-        the same τ again (RK4's two mid-step stages, the grid's knots) can reuse them."""
-        return (*self.film1.coefficients(tau), *self.film2.coefficients(tau))
+        """Both FiLM layers' scale 1 + γ and shift β at τ (B,): (1 + γ₁, β₁, 1 + γ₂, β₂). They
+        depend on τ alone, so a solver that meets the same τ again (RK4's two mid-step stages,
+        the grid's knots, every plan's grid) can reuse them (``inference.frozen_field``)."""
+        g1, b1 = self.film1.coefficients(tau)
+        g2, b2 = self.film2.coefficients(tau)
+        return 1 + g1, b1, 1 + g2, b2
 
-    def kept_modulation(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``modulation`` at the one τ every row of ``tau`` holds, (1, width) each, computed once
-        per τ and kept while the FiLM weights are unchanged: a planner meets the same grid at
-        every replan. An in-place change of a weight (an optimiser step, ``load_state_dict``)
-        bumps its version counter, which empties the store."""
-        version = (tau.device, tau.dtype, *(p._version for p in self._film))
-        if self._kept_version != version:
-            self._kept.clear()
-            self._kept_version = version
-        key = float(tau[0])
-        found = self._kept.get(key)
-        if found is None:
-            found = self._kept[key] = self.modulation(tau[:1])
-        return found
-
-    def forward(
-        self, z_t: torch.Tensor, tau: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor,
-        modulation: tuple[torch.Tensor, ...] | None = None,
-    ) -> torch.Tensor:  # fmt: skip
+    def forward(self, z_t: torch.Tensor, tau: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """dz/dτ (B, K, D); τ (B,), or (1,) for all rows. ``inference.frozen_field`` is the same
+        field with z_0 and c fixed, for the planner."""
         b = z_t.shape[0]
-        g1, b1, g2, b2 = modulation if modulation is not None else self.modulation(tau)
+        s1, h1, s2, h2 = self.modulation(tau)
         x = torch.cat([z_t.reshape(b, -1), z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1)
-        x = self.act(self.fc1(x) * (1 + g1) + b1)
-        x = self.act(self.fc2(x) * (1 + g2) + b2)
+        x = self.act(self.fc1(x) * s1 + h1)
+        x = self.act(self.fc2(x) * s2 + h2)
         return self.fc3(x).view(b, *self.shape)
 
 
@@ -254,13 +240,13 @@ class PTFlow(nn.Module):
         self, z_0: torch.Tensor, c: torch.Tensor, reuse: bool = False
     ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         """v(z, τ) for the ODE solvers, with z_0 and c fixed; z flat (B, K·D). ``reuse``: the
-        FiLM modulation of every τ met is kept (``VelocityField.kept_modulation``; the solvers
-        give all rows one τ), for inference without gradients; not for graphs being traced or
-        exported (it reads τ's value)."""
+        inference form (``inference.frozen_field``: what depends on z_0, c or τ alone computed
+        once), without gradients; not for graphs being traced or exported (it reads τ's value)."""
+        if reuse:
+            return inference.frozen_field(self.velocity, z_0, c)
         shape = z_0.shape
 
         def v(z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            modulation = self.velocity.kept_modulation(tau) if reuse else None
-            return self.velocity(z.view(shape), tau, z_0, c, modulation).reshape(shape[0], -1)
+            return self.velocity(z.view(shape), tau, z_0, c).reshape(shape[0], -1)
 
         return v

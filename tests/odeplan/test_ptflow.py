@@ -263,35 +263,6 @@ def test_frame_units_weigh_the_velocity_loss_by_the_square_of_each_samples_frame
     assert whole == pytest.approx((0.02**2 * parts[0] + 0.06**2 * parts[1]) / 2, rel=1e-5)
 
 
-def test_kept_film_modulation_changes_nothing_and_follows_the_weights():
-    """Reusing v_θ's FiLM terms across evaluations at the same τ gives the field it replaces
-    (bit for bit at batch 1), and an optimiser step on the weights empties what was kept."""
-    from odeplan.solvers import integrate
-
-    torch.manual_seed(0)
-    model = small_model()
-    for p in model.parameters():  # FiLM's last layer starts at zero: give it something to say
-        torch.nn.init.normal_(p, std=0.1)
-    s = torch.randn(3, *model.config.tokens)
-    with torch.inference_mode():
-        z_0, c = model.encode(s, s), model.encode_goal(s.flip(0), s)
-        grid = [0.0, 0.05, 0.1, 0.25]
-        for rows in (slice(0, 1), slice(0, 3)):
-            args = (z_0[rows].flatten(1), grid, "rk4", 0.125)
-            fresh = integrate(model.field(z_0[rows], c[rows]), *args, dense=True)
-            kept = integrate(model.field(z_0[rows], c[rows], reuse=True), *args, dense=True)
-            assert (torch.equal if rows.stop == 1 else torch.allclose)(kept, fresh)
-        before = model.velocity.kept_modulation(torch.full((1,), 0.05))
-    opt = torch.optim.SGD(model.parameters(), lr=0.1)
-    tau = torch.full((2,), 0.05)
-    model.velocity(z_0[:2].clone(), tau, z_0[:2].clone(), c[:2].clone()).sum().backward()
-    opt.step()
-    with torch.inference_mode():
-        after = model.velocity.kept_modulation(torch.full((1,), 0.05))
-        assert not torch.equal(after[0], before[0])
-        assert torch.equal(after[0], model.velocity.modulation(torch.full((1,), 0.05))[0])
-
-
 def test_the_start_of_a_plan_encodes_state_and_goal_in_one_pass_unless_the_goal_has_its_own_encoder():
     model = small_model()
     s, goal = torch.randn(4, *model.config.tokens), torch.randn(4, *model.config.tokens)

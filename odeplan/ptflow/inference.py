@@ -1,0 +1,220 @@
+"""Inference forms of the networks a plan runs: the same functions in fewer tensor operations.
+
+A plan at batch 1 is a few hundred tiny tensor operations, and in eager torch each costs
+microseconds whatever its size, so a replan's time is mostly how many operations it runs and
+what each one drags along (a module call, a transposed weight, a bias copied into the output).
+The forms here compute what the modules' ``forward`` computes, to float rounding, in inference
+mode only (no gradients; the training path and the exported graph keep the modules):
+
+- the weights are kept transposed and contiguous, and the layers are called as functions;
+- the exact GELU, 0.5·x·(1 + erf(x/√2)), is two operations, ``_gelu``: u + u·erf(u) with
+  u = x/√2, its two constant factors folded into the layers before and after it (a fused
+  GELU costs several times an erf at these sizes);
+- what depends on the weights alone is computed once: f_dyn's position and frame embeddings
+  summed, its first block's query projection (its queries are parameters), the head's input
+  and output standardisation folded into its first and last layers;
+- what depends on one plan alone is computed once per plan (v_θ's first layer on z_0 and c,
+  in ``VelocityField.frozen``), and what depends on τ alone once per τ (the FiLM terms).
+
+``Prepared`` keeps what is derived from a module's weights and rebuilds it when one of them
+has changed in place (an optimiser step, ``load_state_dict``) or moved (``.to(device)``),
+as its tensors' version counters and storage tell.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import nn
+
+
+class Prepared:
+    """``build(module)`` kept while the module's parameters and buffers are unchanged."""
+
+    def __init__(self, module: nn.Module, build: Callable[[nn.Module], Any]) -> None:
+        self.module, self.build = module, build
+        self.tensors = [*module.parameters(), *module.buffers()]
+        self.key: tuple[tuple[int, int], ...] | None = None
+        self.value: Any = None
+
+    def get(self) -> Any:
+        key = tuple((t.data_ptr(), t._version) for t in self.tensors)
+        if key != self.key:
+            with torch.inference_mode():
+                self.value = self.build(self.module)
+            self.key = key
+        return self.value
+
+
+def prepared(module: nn.Module, build: Callable[[nn.Module], Any]) -> Any:
+    """``build(module)``, kept on the module (``Prepared``) for the next call."""
+    keeper: Prepared | None = module.__dict__.get("_prepared")
+    if keeper is None or keeper.build is not build:
+        keeper = Prepared(module, build)
+        module.__dict__["_prepared"] = keeper
+    return keeper.get()
+
+
+def _t(layer: nn.Linear) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A linear layer as (Wᵀ contiguous, b), for ``_linear``."""
+    return layer.weight.detach().t().contiguous(), None if layer.bias is None else layer.bias.detach()
+
+
+def _linear(x: torch.Tensor, wt: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """x Wᵀ + b over the last axis of x (any leading axes)."""
+    flat = x.reshape(-1, x.shape[-1])
+    y = torch.mm(flat, wt) if b is None else torch.addmm(b, flat, wt)
+    return y.view(*x.shape[:-1], wt.shape[1])
+
+
+_SQRT1_2 = 0.7071067811865476
+
+
+def _gelu(u: torch.Tensor) -> torch.Tensor:
+    """√2·GELU(√2·u) = u·(1 + erf(u)): a GELU whose input layer was scaled by 1/√2 and whose
+    output layer is scaled by 1/√2 (``_scaled``)."""
+    return torch.addcmul(u, u, torch.erf(u))
+
+
+def _scaled(weights: tuple[torch.Tensor, torch.Tensor | None], into: float, out: float) -> tuple[torch.Tensor, Any]:
+    """A transposed layer (Wᵀ, b) that reads ``into``·x and returns ``out``·y."""
+    wt, b = weights
+    return (wt * (into * out)).contiguous(), None if b is None else b * out
+
+
+def _norm(layer: nn.LayerNorm) -> tuple[tuple[int, ...], torch.Tensor | None, torch.Tensor | None, float]:
+    w = None if layer.weight is None else layer.weight.detach()
+    b = None if layer.bias is None else layer.bias.detach()
+    return tuple(layer.normalized_shape), w, b, layer.eps
+
+
+def _block_weights(block: Any) -> dict[str, Any]:
+    mlp = block.mlp
+    return {
+        "heads": block.heads, "norm_q": _norm(block.norm_q), "q": _t(block.q), "norm_kv": _norm(block.norm_kv),
+        "kv": _t(block.kv), "out": _t(block.out), "norm_mlp": _norm(block.norm_mlp),
+        "fc1": _scaled(_t(mlp[0]), 1.0, _SQRT1_2), "fc2": _scaled(_t(mlp[2]), _SQRT1_2, 1.0),  # around _gelu
+    }  # fmt: skip
+
+
+def _encoder_weights(encoder: Any) -> dict[str, Any]:
+    first = encoder.blocks[0]
+    queries = encoder.queries.detach()
+    offset = encoder.position + encoder.frame[0]
+    if encoder.decoupled:
+        offset = torch.cat([offset, encoder.position + encoder.frame[1]], dim=1)
+    return {
+        "embed": _t(encoder.embed),
+        "offset": offset.detach(),  # (1, N or 2N, D): which token, from which frame
+        "queries": queries,
+        "first_q": _linear(F.layer_norm(queries, *_norm(first.norm_q)), *_t(first.q)),
+        "blocks": [_block_weights(b) for b in encoder.blocks],
+    }
+
+
+def _attend(w: dict[str, Any], x: torch.Tensor, context: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
+    """One ``CrossAttentionBlock``; ``q`` its query projection when known already."""
+    b, nq, d = x.shape
+    h = w["heads"]
+    if q is None:
+        q = _linear(F.layer_norm(x, *w["norm_q"]), *w["q"])
+    q = q.expand(b, nq, d).reshape(b, nq, h, d // h).transpose(1, 2)
+    k, v = _linear(F.layer_norm(context, *w["norm_kv"]), *w["kv"]).view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+    attended = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, nq, d)
+    x = x + _linear(attended, *w["out"])
+    return x + _linear(_gelu(_linear(F.layer_norm(x, *w["norm_mlp"]), *w["fc1"])), *w["fc2"])
+
+
+def encode(encoder: Any, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
+    """``DynamicsEncoder.forward``'s z (B, K, D) in its inference form."""
+    w = prepared(encoder, _encoder_weights)
+    tokens = torch.cat([s_t, s_0], dim=1) if encoder.decoupled else s_t
+    context = _linear(tokens, *w["embed"]) + w["offset"]
+    z = w["queries"].expand(s_t.shape[0], -1, -1)
+    for i, block in enumerate(w["blocks"]):
+        z = _attend(block, z, context, w["first_q"] if i == 0 else None)
+    return F.layer_norm(z, z.shape[-1:])
+
+
+def _head_weights(head: Any) -> dict[str, Any]:
+    """The head's MLP with its input standardisation folded into the first layer,
+    ((x − μ) / σ) W₁ᵀ + b₁ = x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ), its output scaling into the last,
+    and the GELUs' factors into the layers around them (``_gelu``)."""
+    layers = [m for m in head.net if isinstance(m, nn.Linear)]
+    acts = [m for m in head.net if not isinstance(m, nn.Linear)]
+    if not all(isinstance(a, nn.GELU) and a.approximate == "none" for a in acts) or len(acts) != len(layers) - 1:
+        raise TypeError("the head's inference form expects Linear layers with exact GELUs between them")
+    weights = [_t(m) for m in layers]
+    wt, b = weights[0]
+    mean, std = head.in_mean.detach(), head.in_std.detach()
+    assert b is not None
+    weights[0] = (wt / std[:, None], b - (mean / std) @ wt)
+    wt, b = weights[-1]
+    assert b is not None
+    shape = (head.config.subgoals + 1, head.layout.dim)
+    out_std = torch.broadcast_to(head.out_std.detach(), shape).reshape(-1)
+    out_mean = torch.broadcast_to(head.out_mean.detach(), shape).reshape(-1)
+    weights[-1] = (wt * out_std, b * out_std + out_mean)
+    last = len(weights) - 1
+    return {"layers": [_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
+                       for i, w in enumerate(weights)]}  # fmt: skip
+
+
+def head_targets(head: Any, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the MLP in physical
+    units, its first ``relative_dims`` values then measured from ``reference`` (B, relative_dims)."""
+    layers = prepared(head, _head_weights)["layers"]
+    for wt, b in layers[:-1]:
+        x = _gelu(torch.addmm(b, x, wt))
+    wt, b = layers[-1]
+    y = torch.addmm(b, x, wt).view(x.shape[0], head.config.subgoals + 1, head.layout.dim)
+    y[..., : head.layout.relative_dims] += reference.unsqueeze(1)
+    return y
+
+
+def _velocity_weights(velocity: Any) -> dict[str, Any]:
+    """v_θ's layers transposed, the first split into its z_t rows and its [z_0, c] rows; and the
+    store of FiLM terms by τ (emptied with the rest when a weight changes)."""
+    flat = velocity.fc1.in_features // 3
+    wt, b = _t(velocity.fc1)
+    return {
+        "z": wt[:flat].contiguous(), "z0c": wt[flat:].contiguous(), "b1": b, "fc2": _t(velocity.fc2),
+        "fc3": _t(velocity.fc3), "folded": {},
+    }  # fmt: skip
+
+
+def frozen_field(velocity: Any, z_0: torch.Tensor, c: torch.Tensor, keep: bool = True) -> Callable[..., torch.Tensor]:
+    """v(z, τ) of ``VelocityField`` with z_0 and c fixed: z flat (B, K·D) → (B, K·D). The first
+    layer's [z_0, c] part is computed here once; at each τ met, the FiLM terms once, the second
+    layer's bias folded into the shift ((x + b₂)·s₂ + h₂ = x·s₂ + (b₂·s₂ + h₂)); an evaluation
+    is then seven operations. The solvers give every row one τ.
+
+    ``keep`` False: nothing kept across calls and τ's value never read, for a graph being
+    exported (a τ the graph holds as a constant gives FiLM terms the exporter folds)."""
+    w = prepared(velocity, _velocity_weights) if keep else _velocity_weights(velocity)
+    b = z_0.shape[0]
+    fixed = torch.addmm(w["b1"], torch.cat([z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1), w["z0c"])
+    w_z, folded = w["z"], w["folded"]
+    (w2, b2), (w3, b3) = w["fc2"], w["fc3"]
+
+    def terms_at(tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        s1, h1, s2, h2 = velocity.modulation(tau)
+        return s1, h1, s2, torch.addcmul(h2, b2, s2)
+
+    def v(z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        if keep:
+            key = float(tau[0])
+            terms = folded.get(key)
+            if terms is None:
+                terms = folded[key] = terms_at(tau[:1])
+        else:
+            terms = terms_at(tau)
+        s1, h1, s2, h2 = terms
+        x = F.silu(torch.addcmul(h1, torch.addmm(fixed, z, w_z), s1))
+        x = F.silu(torch.addcmul(h2, torch.mm(x, w2), s2))
+        return torch.addmm(b3, x, w3)
+
+    return v
