@@ -28,6 +28,7 @@ from odeplan.backbones.camera import CameraStateBackbone
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
 from odeplan.idm import InverseDynamics, context_features, load_idm
+from odeplan.ptflow import inference
 from odeplan.solvers import TABLEAUS, integrate
 from odeplan.world import ODEWorld
 
@@ -57,11 +58,13 @@ class PlanGraph(nn.Module):
         z_0 = model.encode(s, s)
         c = model.encode_goal(goal, s)
         if cfg.mode == "velocity":
-            v = model.velocity(z_0, torch.zeros_like(s[:, 0, 0]), z_0, c)
-            feats = torch.cat([z_0.flatten(1), v.flatten(1)], dim=1)
+            at_zero = torch.zeros(1, dtype=s.dtype, device=s.device)  # one constant τ: FiLM terms folded
+            v = inference.frozen_field(model.velocity, z_0, c, keep=False)(z_0.flatten(1), at_zero)
+            feats = torch.cat([z_0.flatten(1), v], dim=1)
         else:
-            z = integrate(model.field(z_0, c), z_0.flatten(1), self.points, self.method, self.step, grad=True,
-                          dense=True, check_values=False)  # fmt: skip
+            field = inference.frozen_field(model.velocity, z_0, c, keep=False)  # the [z_0, c] part once
+            z = integrate(field, z_0.flatten(1), self.points, self.method, self.step, grad=True, dense=True,
+                          check_values=False)  # fmt: skip
             feats = z.transpose(0, 1).flatten(1)  # (B, L·K·D): the current latent and the subgoals
         x = torch.cat([*context_features(cfg, s, goal), feats, proprio], dim=1)
         return self.idm.targets(x, reference)
