@@ -55,8 +55,7 @@ class PlanGraph(nn.Module):
         if cfg.mode == "bc":
             x = torch.cat([s.flatten(1), goal.flatten(1), proprio], dim=1)
             return self.idm.targets(x, reference)
-        z_0 = model.encode(s, s)
-        c = model.encode_goal(goal, s)
+        z_0, c = model.encode_start(s, goal)  # the state and the goal in one pass of f_dyn
         if cfg.mode == "velocity":
             at_zero = torch.zeros(1, dtype=s.dtype, device=s.device)  # one constant τ: FiLM terms folded
             v = inference.frozen_field(model.velocity, z_0, c, keep=False)(z_0.flatten(1), at_zero)
