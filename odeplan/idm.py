@@ -239,9 +239,8 @@ def plan_features(
             return feats, torch.empty(s.shape[0], 0, 1, 1, device=s.device)
         if config.mode == "velocity":
             z_0, c = model.encode_start(s, goal)
-            tau = torch.full((1,), float(shift), device=s.device)  # one τ for every row
             z = world.latents(s, goal, torch.tensor([0.0, shift]))[-1] if shift > 0 else z_0
-            v = inference.frozen_field(model.velocity, z_0, c)(z.flatten(1), tau)
+            v = inference.frozen_field(model.velocity, z_0, c)(z.flatten(1), float(shift))  # one τ, every row
             return with_observation(torch.cat([z.flatten(1), v], dim=1)), z.unsqueeze(1)
         taus = config.taus[1:] if config.mode == "sequential" else np.array([config.single_tau])
         points = [0.0, shift, *(shift + taus)] if shift > 0 else [0.0, *taus]

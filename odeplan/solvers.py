@@ -15,6 +15,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,7 +24,9 @@ from odeplan.exceptions import UsageError
 
 Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """v(z, τ): z (B, D), τ (B,) → dz/dτ (B, D). The fixed-step solvers pass τ as (1,), one time
-for every row, which a field broadcasts (and an exported graph then holds as a constant)."""
+for every row, which a field broadcasts (and an exported graph then holds as a constant). A
+field with the attribute ``float_time`` true is given τ as a Python float instead, so that no
+tensor is made per stage (``inference.frozen_field``)."""
 
 
 @dataclass(frozen=True)
@@ -68,10 +71,12 @@ METHODS = (*TABLEAUS, *ADAPTIVE)
 
 
 def rk_step(
-    field: Field, z: torch.Tensor, tau: torch.Tensor, h: float, tableau: Tableau, k1: torch.Tensor | None = None
-) -> torch.Tensor:
-    """One step of size h (may be negative) from (z, τ); z (B, D), τ (B,). ``k1``: the field at
-    (z, τ) when the caller has it already (its first stage)."""
+    field: Field, z: torch.Tensor, tau: torch.Tensor | float, h: float, tableau: Tableau,
+    k1: torch.Tensor | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """One step of size h (may be negative) from (z, τ); z (B, D), τ (B,), (1,) or a float the
+    field takes (``float_time``). ``k1``: the field at (z, τ) when the caller has it already
+    (its first stage)."""
     ks: list[torch.Tensor] = [] if k1 is None else [k1]
     stages, weights = tableau.plan
     times = {0.0: tau}  # each stage's τ, once per node (RK4's two mid-step stages share theirs)
@@ -81,7 +86,7 @@ def rk_step(
             zi = torch.add(zi, ks[j], alpha=h * a)  # one operation: z + (h a_ij) k_j
         if c not in times:
             times[c] = tau + c * h
-        ks.append(field(zi, times[c]))
+        ks.append(field(zi, times[c]))  # type: ignore[arg-type]  # a float for a float_time field
     out = z
     for i, b in weights:
         out = torch.add(out, ks[i], alpha=h * b)
@@ -168,15 +173,16 @@ def _dense(field: Field, z0: torch.Tensor, grid: list[float], tableau: Tableau, 
     span = grid[-1] - grid[0]
     n = max(1, math.ceil(abs(span) / step - 1e-9))
     h = span / n
-    knots = torch.tensor([grid[0] + k * h for k in range(n + 1)], dtype=z0.dtype, device=z0.device)
+    knots: list[Any] = [grid[0] + k * h for k in range(n + 1)]
+    if not getattr(field, "float_time", False):
+        knots = list(torch.tensor(knots, dtype=z0.dtype, device=z0.device).split(1))
     zs, fs = [z0], []
     z = z0
     for k in range(n):
-        tau = knots[k : k + 1]
-        fs.append(field(z, tau))
-        z = rk_step(field, z, tau, h, tableau, k1=fs[-1])  # the Hermite derivative is RK's first stage
+        fs.append(field(z, knots[k]))
+        z = rk_step(field, z, knots[k], h, tableau, k1=fs[-1])  # the Hermite derivative is RK's first stage
         zs.append(z)
-    fs.append(field(z, knots[n:]))
+    fs.append(field(z, knots[n]))
     # every output is a fixed combination of the knots' states and derivatives: one product
     weights = torch.from_numpy(_hermite_weights(tuple(grid), n, h)).to(dtype=z0.dtype, device=z0.device)
     ends = torch.cat([torch.stack(zs), torch.stack(fs)]).flatten(1)  # (2(n + 1), B·D)

@@ -115,28 +115,33 @@ def _encoder_weights(encoder: Any) -> dict[str, Any]:
     }
 
 
-def _attend(w: dict[str, Any], x: torch.Tensor, context: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
-    """One ``CrossAttentionBlock``; ``q`` its query projection when known already."""
-    b, nq, d = x.shape
-    h = w["heads"]
+def _attend(w: dict[str, Any], x: torch.Tensor, context: torch.Tensor, b: int, q: torch.Tensor | None) -> torch.Tensor:
+    """One ``CrossAttentionBlock`` on rows: x (B·K, D) queries, context (B·M, D); ``q`` the
+    query projection when known already ((1, K, D), the same for every batch row)."""
+    d, h = x.shape[1], w["heads"]
+    nq = x.shape[0] // b
     if q is None:
-        q = _linear(F.layer_norm(x, *w["norm_q"]), *w["q"])
-    q = q.expand(b, nq, d).reshape(b, nq, h, d // h).transpose(1, 2)
-    k, v = _linear(F.layer_norm(context, *w["norm_kv"]), *w["kv"]).view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
-    attended = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, nq, d)
-    x = x + _linear(attended, *w["out"])
-    return x + _linear(_gelu(_linear(F.layer_norm(x, *w["norm_mlp"]), *w["fc1"])), *w["fc2"])
+        q = torch.addmm(w["q"][1], F.layer_norm(x, *w["norm_q"]), w["q"][0])
+    q = (q.expand(b, nq, d) if q.ndim == 3 else q.view(b, nq, d)).reshape(b, nq, h, d // h).transpose(1, 2)
+    kv = torch.addmm(w["kv"][1], F.layer_norm(context, *w["norm_kv"]), w["kv"][0])
+    k, v = kv.view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+    attended = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(x.shape)
+    x = torch.addmm(x, attended, w["out"][0]).add_(w["out"][1])
+    hidden = _gelu(torch.addmm(w["fc1"][1], F.layer_norm(x, *w["norm_mlp"]), w["fc1"][0]))
+    return torch.addmm(x, hidden, w["fc2"][0]).add_(w["fc2"][1])
 
 
 def encode(encoder: Any, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
-    """``DynamicsEncoder.forward``'s z (B, K, D) in its inference form."""
+    """``DynamicsEncoder.forward``'s z (B, K, D) in its inference form, on rows of tokens."""
     w = prepared(encoder, _encoder_weights)
+    b = s_t.shape[0]
     tokens = torch.cat([s_t, s_0], dim=1) if encoder.decoupled else s_t
-    context = _linear(tokens, *w["embed"]) + w["offset"]
-    z = w["queries"].expand(s_t.shape[0], -1, -1)
+    context = (_linear(tokens, *w["embed"]) + w["offset"]).flatten(0, 1)  # (B·M, D)
+    queries = w["queries"][0]  # (K, D)
+    z = queries.expand(b, *queries.shape).reshape(-1, queries.shape[1])
     for i, block in enumerate(w["blocks"]):
-        z = _attend(block, z, context, w["first_q"] if i == 0 else None)
-    return F.layer_norm(z, z.shape[-1:])
+        z = _attend(block, z, context, b, w["first_q"] if i == 0 else None)
+    return F.layer_norm(z, z.shape[-1:]).view(b, -1, z.shape[-1])
 
 
 def _head_weights(head: Any) -> dict[str, Any]:
@@ -186,35 +191,43 @@ def _velocity_weights(velocity: Any) -> dict[str, Any]:
     }  # fmt: skip
 
 
+class _FrozenField:
+    """``frozen_field``'s v(z, τ)."""
+
+    def __init__(self, velocity: Any, z_0: torch.Tensor, c: torch.Tensor, keep: bool) -> None:
+        w = prepared(velocity, _velocity_weights) if keep else _velocity_weights(velocity)
+        b = z_0.shape[0]
+        self.fixed = torch.addmm(w["b1"], torch.cat([z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1), w["z0c"])
+        self.velocity, self.keep, self.float_time = velocity, keep, keep
+        self.w_z, self.folded = w["z"], w["folded"]
+        (self.w2, self.b2), (self.w3, self.b3) = w["fc2"], w["fc3"]
+
+    def terms(self, tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        s1, h1, s2, h2 = self.velocity.modulation(tau)
+        return s1, h1, s2, torch.addcmul(h2, self.b2, s2)
+
+    def __call__(self, z: torch.Tensor, tau: torch.Tensor | float) -> torch.Tensor:
+        if self.keep:
+            key = tau if isinstance(tau, float) else float(tau[0])
+            terms = self.folded.get(key)
+            if terms is None:
+                terms = self.folded[key] = self.terms(torch.full((1,), key, dtype=z.dtype, device=z.device))
+        else:
+            assert isinstance(tau, torch.Tensor)
+            terms = self.terms(tau)
+        s1, h1, s2, h2 = terms
+        x = F.silu(torch.addcmul(h1, torch.addmm(self.fixed, z, self.w_z), s1))
+        x = F.silu(torch.addcmul(h2, torch.mm(x, self.w2), s2))
+        return torch.addmm(self.b3, x, self.w3)
+
+
 def frozen_field(velocity: Any, z_0: torch.Tensor, c: torch.Tensor, keep: bool = True) -> Callable[..., torch.Tensor]:
     """v(z, τ) of ``VelocityField`` with z_0 and c fixed: z flat (B, K·D) → (B, K·D). The first
     layer's [z_0, c] part is computed here once; at each τ met, the FiLM terms once, the second
     layer's bias folded into the shift ((x + b₂)·s₂ + h₂ = x·s₂ + (b₂·s₂ + h₂)); an evaluation
-    is then seven operations. The solvers give every row one τ.
+    is then seven operations. Every row shares one τ, which the solvers give as a float
+    (``float_time``).
 
-    ``keep`` False: nothing kept across calls and τ's value never read, for a graph being
-    exported (a τ the graph holds as a constant gives FiLM terms the exporter folds)."""
-    w = prepared(velocity, _velocity_weights) if keep else _velocity_weights(velocity)
-    b = z_0.shape[0]
-    fixed = torch.addmm(w["b1"], torch.cat([z_0.reshape(b, -1), c.reshape(b, -1)], dim=-1), w["z0c"])
-    w_z, folded = w["z"], w["folded"]
-    (w2, b2), (w3, b3) = w["fc2"], w["fc3"]
-
-    def terms_at(tau: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        s1, h1, s2, h2 = velocity.modulation(tau)
-        return s1, h1, s2, torch.addcmul(h2, b2, s2)
-
-    def v(z: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        if keep:
-            key = float(tau[0])
-            terms = folded.get(key)
-            if terms is None:
-                terms = folded[key] = terms_at(tau[:1])
-        else:
-            terms = terms_at(tau)
-        s1, h1, s2, h2 = terms
-        x = F.silu(torch.addcmul(h1, torch.addmm(fixed, z, w_z), s1))
-        x = F.silu(torch.addcmul(h2, torch.mm(x, w2), s2))
-        return torch.addmm(b3, x, w3)
-
-    return v
+    ``keep`` False: nothing kept across calls and τ's value never read (τ a tensor), for a graph
+    being exported (a τ the graph holds as a constant gives FiLM terms the exporter folds)."""
+    return _FrozenField(velocity, z_0, c, keep)
