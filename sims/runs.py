@@ -128,6 +128,7 @@ def collect(
     max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
     frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
     mode: str = "velocity", disturbances: str | None = None, takeover: tuple[float, float] | None = None,
+    latency_ms: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
@@ -141,13 +142,18 @@ def collect(
     (k mod n)-th of them, so the demonstrations show the expert recovering from each.
     ``takeover`` (a, b) [s], with a learnt ``driver``: the expert takes control at a time drawn
     uniformly in [a, b] for each seed and finishes the episode from the learner's states; those
-    episodes are demonstrations again, so failed ones are skipped unless ``keep_failures``."""
+    episodes are demonstrations again, so failed ones are skipped unless ``keep_failures``.
+    ``latency_ms``: the compute time charged to each of the learner's plans instead of the
+    measured one, so that the same seeds give the same file on any machine and load."""
     if not (np.isfinite(target_noise) and target_noise >= 0):
         raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
     if takeover is not None:
         if driver == "expert":
             raise SimConfigError("takeover hands control from a learnt driver to the expert: give driver planner or bc")
         takeover = _takeover_window(takeover)
+    if latency_ms is not None and (driver == "expert" or not (np.isfinite(latency_ms) and latency_ms >= 0)):
+        raise SimConfigError(f"latency_ms charges a learnt driver's plans a fixed time >= 0 [ms]; got {latency_ms} "
+                             f"with driver {driver!r}")  # fmt: skip
     task = registry.check_task(task)
     if image_size and not registry.has_camera(task):
         raise SimConfigError(f"{task} has no camera here: collect it with --image-size 0")
@@ -163,9 +169,12 @@ def collect(
         if driver != "expert":
             if driver not in ("planner", "bc"):
                 raise SimConfigError(f"driver must be 'expert', 'planner' or 'bc', got {driver!r}")
-            learner, _ = make_driver(driver, env, checkpoint or default_checkpoint(task), mode)
+            fixed: dict[str, Any] = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
+            learner, _ = make_driver(driver, env, checkpoint or default_checkpoint(task), mode, **fixed)
             acting, keep_failures = Labelled(learner, acting), keep_failures or takeover is None
             env_args["labelled"] = {"driver": driver, "mode": mode, "checkpoint": str(checkpoint or "shipped")}
+            if latency_ms is not None:  # measured otherwise, as in files written before the option
+                env_args["labelled"]["latency_ms"] = float(latency_ms)
             if takeover is not None:
                 env_args["labelled"]["takeover_s"] = list(takeover)
         chosen = make_disturbances(disturbances) if disturbances else []

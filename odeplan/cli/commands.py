@@ -29,6 +29,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         mode=args.mode,
         disturbances=args.disturbances,
         takeover=args.takeover,
+        latency_ms=args.latency_ms,
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "

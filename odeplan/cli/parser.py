@@ -83,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="A:B",
         help="--driver planner|bc: the expert takes control at a time drawn in [A, B] s and finishes the episode",
     )
+    p.add_argument("--latency-ms", type=nonnegative_float, default=None, help="--driver planner|bc: " + LATENCY_HELP)
     p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)

@@ -73,18 +73,20 @@ def test_dagger_labels_survive_a_delaying_disturbance(tmp_path):
 def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path):
     """``takeover``: the learner drives until the handover, the expert finishes from the learner's
     states; labels are the expert's throughout and the episode is a demonstration again."""
-    kw = {"image_size": 0, "seed": 20001, "progress": False, "driver": "bc", "disturbances": "displace"}
+    kw = {"image_size": 0, "seed": 20001, "progress": False, "driver": "bc", "disturbances": "displace",
+          "latency_ms": 4.0}  # fmt: skip
     collect("pickplace", 1, tmp_path / "learner.hdf5", **kw)  # seed 20001: bc alone drops the displaced cube
     collect("pickplace", 1, tmp_path / "taken.hdf5", takeover=(2.5, 2.5), **kw)
     alone, taken = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in ("learner", "taken"))
     assert taken.env_args["labelled"]["takeover_s"] == [2.5, 2.5]
+    assert taken.env_args["labelled"]["latency_ms"] == 4.0
     a, b = alone.episode(0), taken.episode(0)
     assert not a.success and b.success
-    # The same learner drove both until the handover (to 1 mrad before the cube moved at 2 s; after
-    # it, contacts grow the measured compute times' jitter), and the expert finished.
-    n, m = (int(np.sum(b.timestamps < t)) for t in (2.0, 2.5))
-    np.testing.assert_allclose(b.obs["joint_states"][:n], a.obs["joint_states"][:n], atol=1e-3)
-    np.testing.assert_allclose(b.obs["joint_states"][:m], a.obs["joint_states"][:m], atol=0.02)
+    # The same learner drove both until the handover (a fixed compute time: the same states bit
+    # for bit), and then the expert finished.
+    m = int(np.sum(b.timestamps < 2.5))
+    np.testing.assert_array_equal(b.obs["joint_states"][:m], a.obs["joint_states"][:m])
+    assert np.abs(b.obs["joint_states"][m + 10 :] - a.obs["joint_states"][m + 10 : len(b.timestamps)]).max() > 0.05
     _assert_expert_labels("pickplace", b)
 
 
@@ -93,4 +95,8 @@ def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
         collect("push", 1, tmp_path / "x.hdf5", image_size=0, takeover=(1.0, 2.0))
     with pytest.raises(SimConfigError, match="0 <= a <= b"):
         collect("push", 1, tmp_path / "x.hdf5", image_size=0, driver="bc", takeover=(2.0, 1.0))
+    with pytest.raises(SimConfigError, match="learnt driver's plans"):
+        collect("push", 1, tmp_path / "x.hdf5", image_size=0, latency_ms=4.0)  # the expert does not plan
+    with pytest.raises(SimConfigError, match=r"got -1\.0"):
+        collect("push", 1, tmp_path / "x.hdf5", image_size=0, driver="bc", latency_ms=-1.0)
     assert not (tmp_path / "x.hdf5").exists()
