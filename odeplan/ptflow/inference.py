@@ -14,7 +14,7 @@ mode only (no gradients; the training path and the exported graph keep the modul
   summed, its first block's query projection (its queries are parameters), the head's input
   and output standardisation folded into its first and last layers;
 - what depends on one plan alone is computed once per plan (v_θ's first layer on z_0 and c,
-  in ``VelocityField.frozen``), and what depends on τ alone once per τ (the FiLM terms).
+  in ``frozen_field``), and what depends on τ alone once per τ (the FiLM terms).
 
 ``Prepared`` keeps what is derived from a module's weights and rebuilds it when one of them
 has changed in place (an optimiser step, ``load_state_dict``) or moved (``.to(device)``),
