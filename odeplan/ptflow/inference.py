@@ -11,8 +11,8 @@ mode only (no gradients; the training path and the exported graph keep the modul
   u = x/√2, its two constant factors folded into the layers before and after it (a fused
   GELU costs several times an erf at these sizes);
 - what depends on the weights alone is computed once: f_dyn's position and frame embeddings
-  summed, its first block's query projection (its queries are parameters), the head's input
-  and output standardisation folded into its first and last layers;
+  summed, its first block's query projection (its queries are parameters), the head's output
+  scaling folded into its last layer;
 - what depends on one plan alone is computed once per plan (v_θ's first layer on z_0 and c,
   in ``frozen_field``), and what depends on τ alone once per τ (the FiLM terms).
 
@@ -145,18 +145,15 @@ def encode(encoder: Any, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
 
 
 def _head_weights(head: Any) -> dict[str, Any]:
-    """The head's MLP with its input standardisation folded into the first layer,
-    ((x − μ) / σ) W₁ᵀ + b₁ = x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ), its output scaling into the last,
-    and the GELUs' factors into the layers around them (``_gelu``)."""
+    """The head's MLP with its output scaling folded into the last layer and the GELUs'
+    factors into the layers around them (``_gelu``). The input standardisation stays a
+    subtraction and a division: folded into the first layer, x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ)
+    cancels large terms where σ is small against μ and loses float32 digits (1e-5 rad)."""
     layers = [m for m in head.net if isinstance(m, nn.Linear)]
     acts = [m for m in head.net if not isinstance(m, nn.Linear)]
     if not all(isinstance(a, nn.GELU) and a.approximate == "none" for a in acts) or len(acts) != len(layers) - 1:
         raise TypeError("the head's inference form expects Linear layers with exact GELUs between them")
     weights = [_t(m) for m in layers]
-    wt, b = weights[0]
-    mean, std = head.in_mean.detach(), head.in_std.detach()
-    assert b is not None
-    weights[0] = (wt / std[:, None], b - (mean / std) @ wt)
     wt, b = weights[-1]
     assert b is not None
     shape = (head.config.subgoals + 1, head.layout.dim)
@@ -164,14 +161,17 @@ def _head_weights(head: Any) -> dict[str, Any]:
     out_mean = torch.broadcast_to(head.out_mean.detach(), shape).reshape(-1)
     weights[-1] = (wt * out_std, b * out_std + out_mean)
     last = len(weights) - 1
-    return {"layers": [_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
+    return {"mean": head.in_mean.detach(), "std": head.in_std.detach(),
+            "layers": [_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
                        for i, w in enumerate(weights)]}  # fmt: skip
 
 
 def head_targets(head: Any, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the MLP in physical
     units, its first ``relative_dims`` values then measured from ``reference`` (B, relative_dims)."""
-    layers = prepared(head, _head_weights)["layers"]
+    w = prepared(head, _head_weights)
+    layers = w["layers"]
+    x = (x - w["mean"]) / w["std"]
     for wt, b in layers[:-1]:
         x = _gelu(torch.addmm(b, x, wt))
     wt, b = layers[-1]

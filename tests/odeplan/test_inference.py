@@ -78,20 +78,24 @@ def test_a_dense_rk4_plan_through_the_inference_forms_matches_the_modules():
     torch.testing.assert_close(fast, reference.detach(), **TOL)
 
 
-def test_the_heads_inference_form_folds_its_standardisation_and_follows_new_statistics():
+def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics():
+    """Inputs that barely vary around a large mean (a block's height, a finger) are where a
+    standardisation folded into the first layer would cancel float32 digits."""
     rng = np.random.default_rng(0)
     config = IDMConfig(mode="sequential", hidden=32, depth=3)
     in_dim, out = 20, (config.subgoals + 1, 8)
 
     def stats() -> dict[str, np.ndarray]:
+        mean, std = rng.normal(size=in_dim), rng.uniform(0.1, 3.0, in_dim)
+        mean[:4], std[:4] = 0.5, 1e-3
         return {
-            "in_mean": rng.normal(size=in_dim), "in_std": rng.uniform(0.1, 3.0, in_dim),
-            "out_mean": rng.normal(size=out), "out_std": rng.uniform(0.01, 0.5, out),
+            "in_mean": mean, "in_std": std, "out_mean": rng.normal(size=out), "out_std": rng.uniform(0.01, 0.5, out),
             "proprio_mean": np.zeros(9), "proprio_std": np.ones(9),
         }  # fmt: skip
 
     head = scrambled(InverseDynamics(config, in_dim, stats()))
     x, reference = torch.randn(5, in_dim) * 2, torch.randn(5, 7)
+    x[:, :4] = 0.5 + 1e-3 * torch.randn(5, 4)
     for _ in range(2):
         expected = head.targets(x, reference).detach()  # gradients on: the module path
         with torch.inference_mode():
