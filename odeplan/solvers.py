@@ -45,7 +45,7 @@ class Tableau:
         return len(self.b)
 
     @functools.cached_property
-    def plan(self) -> tuple[tuple[tuple[float, tuple[tuple[int, float], ...]], ...], tuple[tuple[int, float], ...]]:
+    def nonzero(self) -> tuple[tuple[tuple[float, tuple[tuple[int, float], ...]], ...], tuple[tuple[int, float], ...]]:
         """The nonzero entries: per stage (c_i, ((j, a_ij), …)), then ((i, b_i), …)."""
         stages = tuple((c, tuple((j, a) for j, a in enumerate(row[:i]) if a)) for i, (c, row) in enumerate(
             zip(self.c, self.a, strict=True)))  # fmt: skip
@@ -78,7 +78,7 @@ def rk_step(
     field takes (``float_time``). ``k1``: the field at (z, τ) when the caller has it already
     (its first stage)."""
     ks: list[torch.Tensor] = [] if k1 is None else [k1]
-    stages, weights = tableau.plan
+    stages, weights = tableau.nonzero
     times = {0.0: tau}  # each stage's τ, once per node (RK4's two mid-step stages share theirs)
     for c, row in stages[len(ks) :]:
         zi = z
