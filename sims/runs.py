@@ -185,13 +185,44 @@ def collect(
         def play(k: int) -> EpisodeResult:
             disturbance = chosen[k % len(chosen)] if chosen else None
             if takeover is not None:
-                acting.takeover_s = float(np.random.default_rng([k, 11]).uniform(*takeover))
+                acting.takeover_s = takeover_time(k, takeover)
             return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance)
 
         desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
         return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc)
     finally:
         env.close()
+
+
+def takeover_time(seed: int, window: tuple[float, float]) -> float:
+    """When the expert takes over in episode ``seed`` of a ``collect --takeover A:B`` run [s]."""
+    return float(np.random.default_rng([seed, 11]).uniform(*window))
+
+
+def after_handover(src: str | Path, out: str | Path, min_frames: int = 20) -> int:
+    """The episodes of a ``collect --takeover`` file from the expert's handover on, each
+    re-timed to start at 0, into ``out``; episodes with fewer than ``min_frames`` frames left
+    are dropped. Before the handover the frames hold the expert's labels at the learner's
+    states (DAgger's); after it, the expert's own recovery from them. Returns the count."""
+    import dataclasses
+
+    from odeplan.data import EpisodeReader
+
+    if Path(out).exists():
+        raise SimConfigError(f"{out} exists: after_handover writes a new file")
+    reader = EpisodeReader(src)
+    window = (reader.env_args.get("labelled") or {}).get("takeover_s")
+    if window is None:
+        raise SimConfigError(f"{src} was not recorded with collect --takeover: no handover to cut at")
+    writer = EpisodeWriter(out, {**reader.env_args, "after_handover": True}, reader.problem_info)
+    for ep in reader.episodes():
+        i = int(np.searchsorted(ep.timestamps, takeover_time(ep.seed, tuple(window))))  # first t >= handover
+        if len(ep) - i >= min_frames:
+            writer.add(dataclasses.replace(
+                ep, obs={k: v[i:] for k, v in ep.obs.items()}, actions=ep.actions[i:], rewards=ep.rewards[i:],
+                dones=ep.dones[i:], timestamps=ep.timestamps[i:] - ep.timestamps[i],
+                states=None if ep.states is None else ep.states[i:]))  # fmt: skip
+    return writer.close()
 
 
 def _takeover_window(window: tuple[float, float]) -> tuple[float, float]:

@@ -9,7 +9,7 @@ from odeplan.data import EpisodeReader
 from sims.exceptions import SimConfigError
 from sims.panda.experts import make_expert
 from sims.panda.loop_env import PandaLoop
-from sims.runs import collect
+from sims.runs import after_handover, collect
 
 
 def _assert_expert_labels(task: str, episode) -> None:
@@ -88,6 +88,18 @@ def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path
     np.testing.assert_array_equal(b.obs["joint_states"][:m], a.obs["joint_states"][:m])
     assert np.abs(b.obs["joint_states"][m + 10 :] - a.obs["joint_states"][m + 10 : len(b.timestamps)]).max() > 0.05
     _assert_expert_labels("pickplace", b)
+    # The expert's part alone, from the handover on, re-timed to start at 0.
+    assert after_handover(tmp_path / "taken.hdf5", tmp_path / "post.hdf5") == 1
+    post = EpisodeReader(tmp_path / "post.hdf5")
+    c = post.episode(0)
+    assert post.env_args["after_handover"] and len(c) == len(b) - m and c.timestamps[0] == 0.0
+    np.testing.assert_array_equal(c.obs["joint_states"], b.obs["joint_states"][m:])
+    np.testing.assert_array_equal(c.actions, b.actions[m:])
+    np.testing.assert_allclose(c.timestamps, b.timestamps[m:] - b.timestamps[m])
+    with pytest.raises(SimConfigError, match="not recorded with collect --takeover"):
+        after_handover(tmp_path / "learner.hdf5", tmp_path / "nothing.hdf5")
+    with pytest.raises(SimConfigError, match="exists"):  # never appended to
+        after_handover(tmp_path / "taken.hdf5", tmp_path / "post.hdf5")
 
 
 def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
