@@ -3,12 +3,14 @@ drivers from the core, the one closed loop (``sims.core.loop.run_episode``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from odeplan.data import EpisodeReader
 from odeplan.episode_writer import EpisodeWriter
 from sims import registry
 from sims.core.disturbances import make_disturbances
@@ -204,10 +206,6 @@ def after_handover(src: str | Path, out: str | Path, min_frames: int = 20) -> in
     re-timed to start at 0, into ``out``; episodes with fewer than ``min_frames`` frames left
     are dropped. Before the handover the frames hold the expert's labels at the learner's
     states (DAgger's); after it, the expert's own recovery from them. Returns the count."""
-    import dataclasses
-
-    from odeplan.data import EpisodeReader
-
     if Path(out).exists():
         raise SimConfigError(f"{out} exists: after_handover writes a new file")
     reader = EpisodeReader(src)
