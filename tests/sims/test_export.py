@@ -62,6 +62,14 @@ def test_onnx_runtime_gives_torchs_targets_on_held_out_observations(exported, he
     np.testing.assert_allclose(batched.times, expected.times)
     one = onnx_planner.plan(observations[0], goals[0])  # a single observation, no batch axis
     np.testing.assert_allclose(one.targets, expected.targets[:1], atol=1e-4, rtol=0)
+    # the graph's bound buffers are reused across plans and batch sizes: no plan sees another's
+    first = one.targets.copy()
+    shared_goal = onnx_planner.plan(_stack(observations), goals[0])  # one goal for every row
+    np.testing.assert_array_equal(shared_goal.targets[:1], first)
+    np.testing.assert_array_equal(onnx_planner.plan(_stack(observations), _stack(goals)).targets, batched.targets)
+    other = onnx_planner.plan(observations[1], goals[1])
+    np.testing.assert_array_equal(one.targets, first)
+    np.testing.assert_array_equal(other.targets, batched.targets[1:2])
     if mode != "velocity":
         return
     # the torch planner with ONNX Runtime computing its plans
