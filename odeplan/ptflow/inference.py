@@ -211,6 +211,8 @@ class _FrozenField:
             key = tau if isinstance(tau, float) else float(tau[0])
             terms = self.folded.get(key)
             if terms is None:
+                if len(self.folded) >= 256:  # an adaptive solver's τ are many: keep the store bounded
+                    self.folded.clear()
                 terms = self.folded[key] = self.terms(torch.full((1,), key, dtype=z.dtype, device=z.device))
         else:
             assert isinstance(tau, torch.Tensor)

@@ -66,6 +66,19 @@ def test_the_frozen_field_gives_the_velocity_field_and_follows_a_weight_change()
     torch.testing.assert_close(after, module, **TOL)
 
 
+def test_the_frozen_fields_store_of_film_terms_stays_bounded_under_many_taus():
+    model = scrambled(PTFlow(ModelConfig(tokens=(1, 5), latent_dim=8, heads=2, depth=1, velocity_hidden=16)))
+    s, z = torch.randn(1, 1, 5), torch.randn(1, 8)
+    with torch.inference_mode():
+        z_0, c = model.encode_start(s, s)
+        field = inference.frozen_field(model.velocity, z_0, c)
+        first = field(z, 0.3)
+        for k in range(600):  # the τ an adaptive solver would visit over a few plans
+            field(z, 1e-3 * k)
+        assert 0 < len(field.folded) <= 256
+        torch.testing.assert_close(field(z, 0.3), first, rtol=0, atol=0)  # recomputed, the same
+
+
 def test_a_dense_rk4_plan_through_the_inference_forms_matches_the_modules():
     model = scrambled(PTFlow(ModelConfig(tokens=(1, 12), latent_dim=16, heads=2, depth=2, velocity_hidden=32)))
     s, goal = torch.randn(2, 1, 12), torch.randn(2, 1, 12)
