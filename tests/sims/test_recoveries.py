@@ -73,9 +73,9 @@ def test_dagger_labels_survive_a_delaying_disturbance(tmp_path):
 def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path):
     """``takeover``: the learner drives until the handover, the expert finishes from the learner's
     states; labels are the expert's throughout and the episode is a demonstration again."""
-    kw = {"image_size": 0, "seed": 20001, "progress": False, "driver": "bc", "disturbances": "displace",
+    kw = {"image_size": 0, "seed": 20009, "progress": False, "driver": "bc", "disturbances": "displace",
           "latency_ms": 4.0}  # fmt: skip
-    collect("pickplace", 1, tmp_path / "learner.hdf5", **kw)  # seed 20001: bc alone drops the displaced cube
+    collect("pickplace", 1, tmp_path / "learner.hdf5", **kw)  # seed 20009: bc alone drops the displaced cube
     collect("pickplace", 1, tmp_path / "taken.hdf5", takeover=(2.5, 2.5), **kw)
     alone, taken = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in ("learner", "taken"))
     assert taken.env_args["labelled"]["takeover_s"] == [2.5, 2.5]
