@@ -194,11 +194,16 @@ class NetworkClock:
 
 
 def _networks(planner: Planner) -> list[torch.nn.Module]:
-    """The top-level networks a plan evaluates: backbone (pixels), f_dyn, g_dyn, v_θ, the head."""
+    """The top-level networks a plan evaluates: backbone (pixels) or a camera checkpoint's object
+    estimator, f_dyn, g_dyn, v_θ, the head."""
     model = planner.world.model
     nets = [model.encoder, model.decoder, model.velocity, *planner.idm.children()]
-    if isinstance(planner.world.backbone, torch.nn.Module):
-        nets.append(planner.world.backbone)
+    backbone = planner.world.backbone
+    if isinstance(backbone, torch.nn.Module):
+        nets.append(backbone)
+    estimator = getattr(backbone, "estimator", None)  # CameraStateBackbone: frames to object poses
+    if isinstance(estimator, torch.nn.Module):
+        nets.append(estimator)
     return nets
 
 

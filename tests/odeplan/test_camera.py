@@ -114,6 +114,18 @@ def test_bad_inputs_are_named(camera_checkpoint, tmp_path):
         ODEWorld.load(copy / "world")
 
 
+def test_bench_replan_counts_the_camera_estimator_among_the_networks(camera_checkpoint):
+    from odeplan.bench_replan import _networks, time_checkpoint_head
+    from odeplan.planner import Planner
+
+    ck = camera_checkpoint / "ck"
+    planner = Planner.load(ck / "world", ck / "idm-velocity")
+    assert any(net is planner.world.backbone.estimator for net in _networks(planner))
+    obs, goal = _push_observation(1000, 32)
+    row = time_checkpoint_head(planner, obs, goal, batches=(1,), repeats=8)["plan"][0]
+    assert 0.0 <= row["outside_networks_share"] < 1.0
+
+
 def test_obs_pixels_picks_or_checks_the_checkpoint(camera_checkpoint, capsys):
     from odeplan.cli import main
 
