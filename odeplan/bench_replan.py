@@ -216,20 +216,22 @@ def time_checkpoint_head(
     batches: tuple[int, ...] = (1, 8, 64), repeats: int = 200,
 ) -> dict[str, Any]:  # fmt: skip
     """A trained planner timed as the closed loop uses it, from the observation dict to targets,
-    on the calling thread: ``plan`` per stage (p50, p99) at each batch size, with the share of
-    its time outside the networks' own forward passes, and ``step`` (one replan per call, as
-    when one is due every Δτ) at batch 1."""
+    on the calling thread: ``plan`` per stage (p50, p99) at each batch size toward a goal
+    given to ``reset`` (encoded once, as in an episode), with the share of its time outside the
+    networks' own forward passes, and ``step`` (one replan per call, as when one is due every
+    Δτ) at batch 1."""
     rows = []
     clock = NetworkClock(_networks(planner) if isinstance(planner, Planner) else [])  # ONNX: one graph
     try:
         for batch in batches:
-            obs, g = _stack(observation, batch), _stack(goal, batch)
+            obs = _stack(observation, batch)
+            planner.reset(_stack(goal, batch))  # the goal encoded once, as an episode does
             n = repeats if batch == 1 else max(10, repeats // (4 * batch) + 10)
             stages: dict[str, list[float]] = {}
             outside = []
             for k in range(n + 5):
                 clock.seconds = 0.0
-                plan = planner.plan(obs, g)
+                plan = planner.plan(obs)
                 if k >= 5:  # warm-up
                     for name, ms in plan.timing_ms.items():
                         stages.setdefault(name, []).append(ms)
