@@ -120,4 +120,5 @@ def _run(
     row = {k: summary[k] for k in KEPT}
     row["events"] = [r.events for r in results[:3]]
     row["failed_seeds"] = [r.seed for r in results if not r.success]
+    row["violation_seeds"] = {r.seed: r.limit_violations for r in results if r.limit_violations}  # steps past a limit
     return row

@@ -185,4 +185,5 @@ def test_bench_robust_end_to_end_the_planner_survives_stale_observations(tmp_pat
     stale = result["disturbances"]["stale"]
     assert stale["applicable"] and stale["magnitudes"] == {"share": 0.3}
     assert stale["success_rate"] >= 0.75 and stale["limit_violations"] == 0 and stale["diverged"] == 0
+    assert stale["violation_seeds"] == {} and set(stale["failed_seeds"]) <= {1000, 1001, 1002, 1003}
     assert result["nominal"]["limit_violations"] == 0
