@@ -162,7 +162,8 @@ def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, 
 
 
 def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
-    """The goal's block height is 0.02 m in every demonstration, so the shipped heads divide it by
+    """The goal's block height is 0.02 m in every demonstration, so heads trained before
+    ``train-idm`` gave such inputs unit std itself (the shipped sequential head) divide it by
     their 1e-3 floor; the camera checkpoint's copies give it unit std. They plan nearly the same
     from the true goal and barely move when the estimated height is 0.2 mm off."""
     from odeplan.planner import Planner
@@ -171,7 +172,7 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
     obs, goal = _push_observation(1002, 0)
     moved = {**goal, "object_state": goal["object_state"] + np.array([0, 0, 2e-4, 0, 0, 0])}
     change = {}
-    for name, head in (("shipped", SHIPPED_PUSH / "idm-velocity"), ("camera", ck / "idm-velocity")):
+    for name, head in (("shipped", SHIPPED_PUSH / "idm-sequential"), ("camera", ck / "idm-sequential")):
         planner = Planner.load(SHIPPED_PUSH / "world", head)  # the same world model: the camera's is the teacher's
         planner.reset(goal)
         exact = planner.plan(obs).targets
@@ -180,7 +181,7 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
     same = np.abs(change["shipped"][0] - change["camera"][0]).max()
     assert same < 5e-3  # the goal's hand height varied by the goal IK's tolerance, below the floor
     assert change["camera"][1] < 0.05 * change["shipped"][1], change
-    config = json.loads((ck / "idm-velocity" / "config.json").read_text())
+    config = json.loads((ck / "idm-sequential" / "config.json").read_text())
     assert 18 + 14 in config["constant_inputs_unit_std"]  # the goal's block height (token 14 of 18)
 
 
