@@ -128,9 +128,12 @@ def test_plan_latency_through_the_real_planner_is_charged_to_simulated_time(push
     from sims.core.drivers import make_driver, shipped_checkpoint
 
     driver, _ = make_driver("planner", push_env, shipped_checkpoint("push"), "velocity", extra_latency_s=extra_s)
+    planner = driver.planner
+    observation = push_env.reset(1000)
+    planner.reset(push_env.goal.observation())
+    planner.plan(observation)  # the first plan prepares the inference weights: not timed below
     with short(push_env, 1.0):
         result = run_episode(push_env, driver, 1000)
-    planner = driver.planner
     assert result.faults == 0 and min(result.replan_ms) >= extra_s * 1e3
     if extra_s:
         assert 4 <= len(result.replan_ms) < 8
