@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from controllers.arm import Arm, ArmState, is_finite
 from controllers.limits import PositionLimit
-from controllers.solvers import OSQP_MAX_ITER, OSQP_OK, Solution
+from controllers.solvers import OSQP_INFTY, OSQP_MAX_ITER, OSQP_OK, Solution
 
 
 class FusedOsqpTracking:
@@ -125,6 +125,23 @@ class FusedOsqpTracking:
             if t1.max() <= 0.0:
                 return Solution(x, True, "solved (unconstrained)", 0, time.perf_counter() - start)
         q, ax = self._matrices(state, reference)
+        return self._osqp(q, ax, lo, up, start)
+
+    def brake(self, state: ArmState, reference: np.ndarray, dt: float) -> Solution:
+        """The q̈ nearest ``reference`` clipped into the velocity and braking bounds, subject to
+        the torque rows alone: for a step whose full QP has no solution (a contact has driven a
+        joint toward its range faster than the motors can stop it within the margin), the arm
+        then brakes as hard as its torque limits allow instead of going limp. The torque-only
+        problem always has a solution: τ = 0 meets it."""
+        start = time.perf_counter()
+        lo, up = self.bounds(state, dt)
+        safe = np.minimum(np.maximum(reference, self._lo_acc), self._up_acc)
+        self._lo_acc[...] = -OSQP_INFTY
+        self._up_acc[...] = OSQP_INFTY
+        q, ax = self._matrices(state, safe)
+        return self._osqp(q, ax, lo, up, start)
+
+    def _osqp(self, q: np.ndarray, ax: np.ndarray, lo: np.ndarray, up: np.ndarray, start: float) -> Solution:
         iterations = 0
         for attempt in range(2):
             s = self._solver

@@ -50,6 +50,7 @@ class Solver(ABC):
 
 OSQP_OK = (1, 2)  # OSQP_SOLVED, OSQP_SOLVED_INACCURATE
 OSQP_MAX_ITER = 7  # OSQP_MAX_ITER_REACHED
+OSQP_INFTY = 1e30  # OSQP's infinity: a row bound at or beyond it is no bound
 
 
 @dataclass(frozen=True)

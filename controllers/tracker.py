@@ -19,10 +19,16 @@ so once the surroundings load any joint beyond ``contact_yield[0]`` of its torqu
 arm yields, the PD pull toward q* fading to nothing at ``contact_yield[1]``, and stops
 pressing into what it touches (the scripted experts never load a joint past 0.35 of it).
 
+A contact can also drive a joint toward its range faster than the motors can stop it
+inside the margin (a hand bouncing on the table at 200 Nm of joint load): the QP then has
+no solution. The arm does not go limp: a second QP keeps only the torque limits and asks for
+the accelerations nearest q̈* clipped into the velocity and braking bounds, so the motors
+brake as hard as they can (status ``braking (…)``; ``brake_when_infeasible``).
+
 The gripper, a single force-driven opening, is a clipped PD law beside the QP.
-A solver failure or an infeasible QP never raises: the command falls back to
-gravity compensation with damping, clipped to the torque limits, and says so in
-its status. So does a non-finite state (a simulation that diverged): its fallback
+A solver failure never raises: where braking finds no solution either, the command
+falls back to gravity compensation with damping, clipped to the torque limits, and says
+so in its status. So does a non-finite state (a simulation that diverged): its fallback
 holds zero torque. No command ever carries a non-finite value, the gripper force
 included. Malformed input (a target of the wrong shape, NaN) raises
 ``InputError`` when validated, since that is a bug in the caller, not a state of
@@ -75,7 +81,8 @@ class TrackerConfig:
     already meets every constraint (it is then the exact optimum); limit_guard [rad]:
     distance to a joint range within which an external push toward it is cancelled;
     contact_yield: (start, full) shares of a joint's torque limit, loaded by the
-    surroundings, over which the arm yields (None: never).
+    surroundings, over which the arm yields (None: never); brake_when_infeasible: where the
+    QP has no solution, brake within the torque limits alone before falling back.
     """
 
     kp: float | tuple[float, ...] = 400.0
@@ -91,6 +98,7 @@ class TrackerConfig:
     unconstrained_shortcut: bool = True
     limit_guard: float = 0.06
     contact_yield: tuple[float, float] | None = (0.5, 1.0)
+    brake_when_infeasible: bool = True
 
     def __post_init__(self) -> None:
         # The gripper's derivative term is explicit: keep gripper_kd · dt well below twice the
@@ -128,7 +136,8 @@ class TrackingTarget:
 @dataclass(slots=True)
 class Command:
     """torques: (n,) [Nm], always within the actuator limits; gripper_force [N];
-    status: 'solved', 'solved inaccurate' or 'fallback: <why>'; iterations and
+    status: 'solved', 'solved inaccurate', 'braking (<why the QP failed>)' or
+    'fallback: <why>'; iterations and
     solve_time [s] of the QP; qdd: (n,) planned accelerations (NaN on fallback)."""
 
     torques: np.ndarray
@@ -280,19 +289,45 @@ class QPTracker:
             return self.fallback(state, "non-finite state (a diverged simulation?)")
         state = self.guarded(state)
         grip = self.gripper_force(state, target.gripper)
-        if self._fused is not None and (self.tasks, self.limits) == self._default_pieces:
-            solution = self._fused.solve(state, self.reference_acceleration(state, target), self.config.dt)
+        fused = self._fused is not None and (self.tasks, self.limits) == self._default_pieces
+        reference = self.reference_acceleration(state, target)
+        if fused:
+            assert self._fused is not None
+            solution = self._fused.solve(state, reference, self.config.dt)
         else:
-            solution = self.solver.solve(self.build(state, target))
+            problem = self.build(state, target)
+            solution = self.solver.solve(problem)
+        status = solution.status
         if not solution.success:
             self.solver.reset()  # the fused kernel resets itself
-            return self.fallback(state, f"solver {self.solver.name}: {solution.status}", grip)
+            why = f"solver {self.solver.name}: {solution.status}"
+            if not self.config.brake_when_infeasible:
+                return self.fallback(state, why, grip)
+            if fused:
+                assert self._fused is not None
+                solution = self._fused.brake(state, reference, self.config.dt)
+            else:
+                solution = self.solver.solve(self.braking_problem(state, reference, problem))
+            if not solution.success:
+                self.solver.reset()
+                return self.fallback(state, f"{why}; braking: {solution.status}", grip)
+            status = f"braking ({why})"
         qdd = solution.x
         tau_max = self.arm.tau_max
         tau = np.minimum(np.maximum(state.mass_matrix @ qdd + state.bias, -tau_max), tau_max)
         if not is_finite(tau):
             return self.fallback(state, "non-finite torques", grip)
-        return Command(tau, grip, solution.status, solution.iterations, solution.solve_time, qdd)
+        return Command(tau, grip, status, solution.iterations, solution.solve_time, qdd)
+
+    def braking_problem(self, state: ArmState, reference: np.ndarray, problem: QPProblem) -> QPProblem:
+        """The QP of a step whose ``problem`` has no solution: the tasks toward ``reference``
+        clipped into the problem's bounds on q̈ (velocity, braking), under the torque limits
+        alone. τ = 0 meets those, so it always has a solution."""
+        safe = np.minimum(np.maximum(reference, problem.lb), problem.ub)
+        objectives = [t.objective(state, safe) for t in self.tasks]
+        dt = self.config.dt
+        torque = [lim.constraint(self.arm, state, dt) for lim in self.limits if isinstance(lim, TorqueLimit)]
+        return stack(self.arm.n, objectives, torque)
 
     def apply(self, command: Command, data: mujoco.MjData) -> None:
         """Write the command into ``data.ctrl``."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from controllers import (
     make_solver,
 )
 from controllers.problem import QPProblem
+from controllers.solvers import Solution, Solver
 from sims.panda import scene
 from sims.panda.robot import HOME, panda_arm
 
@@ -218,24 +221,88 @@ def test_unconstrained_shortcut_gives_the_qp_optimum(panda):
     np.testing.assert_allclose(a.torques, b.torques, atol=1e-4)
 
 
-def test_infeasible_problem_falls_back_safely(panda):
+def test_infeasible_problem_brakes_within_the_torque_limits(panda):
     """A joint racing at 20× its velocity limit cannot be brought into range in one step
-    within the torque limits: the tracker falls back to damped gravity compensation."""
+    within the torque limits. The tracker brakes: the torque-feasible q̈ nearest to the
+    velocity and braking bounds, so the velocities after the step are closer to ones that can
+    still stop in range than under the damped fallback (which ``brake_when_infeasible=False``
+    gives, as before)."""
     model, data, arm = panda
     data.qvel[:7] = 20 * arm.velocity_limits
     mujoco.mj_forward(model, data)
+    state = arm.read_state(data)
     for config in (TrackerConfig(), TrackerConfig(solver="qp:daqp")):
         tracker = QPTracker(arm, config)
-        cmd = tracker.command(arm.read_state(data), TrackingTarget(HOME))
-        assert not cmd.ok and cmd.status.startswith("fallback")
-        assert np.all(np.abs(cmd.torques) <= arm.tau_max)
-        state = arm.read_state(data)
+        cmd = tracker.command(state, TrackingTarget(HOME))
+        assert cmd.ok and cmd.status.startswith("braking (solver")
+        assert np.all(np.abs(cmd.torques) <= arm.tau_max + 1e-9)
+        problem = tracker.build(state, TrackingTarget(HOME))
+        safe = np.clip(tracker.reference_acceleration(state, TrackingTarget(HOME)), problem.lb, problem.ub)
+        limp = QPTracker(arm, dataclasses.replace(config, brake_when_infeasible=False))
+        fallback = limp.command(state, TrackingTarget(HOME))
+        assert fallback.status.startswith("fallback")
         expected = np.clip(state.bias - config.fallback_damping * state.qd, -arm.tau_max, arm.tau_max)
-        np.testing.assert_allclose(cmd.torques, expected)
+        np.testing.assert_allclose(fallback.torques, expected)
+        limp_qdd = np.linalg.solve(state.mass_matrix, fallback.torques - state.bias)
+        assert np.linalg.norm(cmd.qdd - safe) < np.linalg.norm(limp_qdd - safe)  # the optimum of the two
     # and the next feasible step is solved again
     data.qvel[:] = 0
     mujoco.mj_forward(model, data)
-    assert tracker.command(arm.read_state(data), TrackingTarget(HOME)).ok
+    assert tracker.command(arm.read_state(data), TrackingTarget(HOME)).status.startswith("solved")
+
+
+class _NeverSolves(Solver):
+    name = "never"
+
+    def solve(self, problem: QPProblem) -> Solution:
+        return Solution(np.full(problem.n, np.nan), False, "not found", 0, 0.0)
+
+    def reset(self) -> None:
+        pass
+
+
+def test_a_solver_that_finds_nothing_falls_back_to_damped_gravity_compensation(panda):
+    _model, data, arm = panda
+    state = arm.read_state(data)
+    config = TrackerConfig()
+    cmd = QPTracker(arm, config, solver=_NeverSolves()).command(state, TrackingTarget(HOME + 0.1, gripper=0.02))
+    assert cmd.status == "fallback: solver never: not found; braking: not found"
+    expected = np.clip(state.bias - config.fallback_damping * state.qd, -arm.tau_max, arm.tau_max)
+    np.testing.assert_allclose(cmd.torques, expected)
+    assert cmd.gripper_force != 0.0 and np.all(np.isnan(cmd.qdd))
+
+
+@pytest.mark.parametrize("brake", [True, False])
+def test_braking_holds_a_joint_an_impulse_drives_toward_its_range(panda_model, brake):
+    """30 Nm on the wrist (joint 6, 12 Nm motor) for 20 ms, 40 mrad from its upper range: the
+    QP has no solution while the push lasts. Braking within the torque limits stops the joint
+    in range; going limp, it passes the range by tens of mrad. MuJoCo's end stops are off, so
+    only the tracker holds the joint."""
+    model = mujoco.MjModel.from_xml_string(scene.scene_xml("nolimits", ""))
+    arm = panda_arm(model)
+    model.jnt_limited[:7] = 0
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    data = mujoco.MjData(model)
+    q0 = HOME.copy()
+    q0[5] = arm.q_max[5] - 0.04
+    data.qpos[:7] = q0
+    mujoco.mj_forward(model, data)
+    tracker = QPTracker(arm, TrackerConfig(brake_when_infeasible=brake))
+    target = TrackingTarget(np.where(np.arange(7) == 5, arm.q_max + 0.2, q0))  # pressing on, beyond the range
+    clearance, statuses = np.inf, set()
+    for k in range(round(0.5 / DT)):
+        data.qfrc_applied[5] = 30.0 if k * DT < 0.02 else 0.0
+        mujoco.mj_step1(model, data)
+        cmd = tracker.command(arm.read_state(data), target)
+        statuses.add(cmd.status.split(" ")[0])
+        tracker.apply(cmd, data)
+        mujoco.mj_step2(model, data)
+        clearance = min(clearance, float(arm.q_max[5] - data.qpos[5]))
+    assert ("braking" in statuses) == brake and ("fallback:" in statuses) != brake
+    if brake:
+        assert clearance > 0.0
+    else:
+        assert clearance < -0.02  # [rad] past the range: the case braking is for
 
 
 def test_bad_input_and_configuration_raise_typed_errors(panda):

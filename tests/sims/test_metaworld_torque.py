@@ -52,7 +52,7 @@ def test_the_scripted_policy_reaches_torque_driven_within_every_limit(reach):
         assert result.success and result.time_to_success is not None
         assert result.limit_violations == 0 and result.faults == 0
         # OSQP runs out of iterations on a few steps in a thousand here (2 of 5770 over four
-        # episodes, with the cold retry); the damped fallback holds those steps.
+        # episodes, with the cold retry); braking within the torque limits holds those steps.
         steps = sum(result.qp_status.values())
         solved = result.qp_status["solved"] + result.qp_status["solved (unconstrained)"]
         assert steps > 500 and solved >= 0.995 * steps

@@ -50,7 +50,8 @@ def test_tracker_reaches_joint_targets_within_the_control_range_and_the_joint_ra
 def test_fast_swings_into_the_ends_of_the_ranges_stay_inside_them(pusher):
     """Bang-bang targets beyond the ranges, switched every 0.5 s: the shoulder, which carries
     the whole arm on ±2 Nm, must start braking early enough (with the tracker's default
-    decelerations its QP went infeasible and the fallback let joints pass their ranges)."""
+    decelerations its QP went infeasible and the damped fallback let joints pass their ranges).
+    Steps whose QP has no solution (braking within the torque limits, or the fallback) stay rare."""
     rng = np.random.default_rng(0)
     arm, steps, fallbacks, violations = pusher.arm, 0, 0, 0
     for episode in range(6):
@@ -60,7 +61,7 @@ def test_fast_swings_into_the_ends_of_the_ranges_stay_inside_them(pusher):
                 target = np.where(rng.random(7) < 0.5, arm.q_min - 1.0, arm.q_max + 1.0)
             pusher.step(target)
         steps += sum(pusher.tracking().qp_status.values())
-        fallbacks += sum(n for status, n in pusher.tracking().qp_status.items() if status.startswith("fallback"))
+        fallbacks += sum(n for status, n in pusher.tracking().qp_status.items() if not status.startswith("solved"))
         violations += pusher.tracking().limit_violations
     assert violations == 0
     assert fallbacks < 0.02 * steps
