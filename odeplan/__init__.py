@@ -28,7 +28,8 @@ from odeplan.exceptions import OdeplanError, UsageError
 if TYPE_CHECKING:  # what type checkers and editors see; at run time the names load on first use
     from odeplan.data import Episode, EpisodeReader
     from odeplan.episode_writer import EpisodeWriter
-    from odeplan.idm import IDMConfig, IDMTrainConfig, load_idm, train_idm
+    from odeplan.idm import IDMConfig, IDMTrainConfig, load_idm
+    from odeplan.idm_training import train_idm
     from odeplan.planner import Plan, Planner, PlannerConfig
     from odeplan.ptflow import LossConfig, ModelConfig
     from odeplan.solvers import integrate
@@ -47,7 +48,7 @@ _PUBLIC = {
     "train_world_model": "odeplan.train",
     "IDMConfig": "odeplan.idm",
     "IDMTrainConfig": "odeplan.idm",
-    "train_idm": "odeplan.idm",
+    "train_idm": "odeplan.idm_training",
     "load_idm": "odeplan.idm",
     "ModelConfig": "odeplan.ptflow",
     "LossConfig": "odeplan.ptflow",

@@ -200,7 +200,8 @@ def world_backbone_dir(checkpoint_dir: str) -> str:
 
 
 def cmd_train_idm(args: argparse.Namespace) -> int:
-    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.idm import IDMConfig, IDMTrainConfig
+    from odeplan.idm_training import train_idm
     from odeplan.world import ODEWorld
 
     world = ODEWorld.load(args.world)

@@ -39,7 +39,8 @@ def train_checkpoint(
 ) -> Path:  # fmt: skip
     """World model and heads on ``data`` into ``folder`` (skipping what exists); ``folder/ck``."""
     from odeplan.checkpoint import source_commit
-    from odeplan.idm import IDMConfig, IDMTrainConfig, train_idm
+    from odeplan.idm import IDMConfig, IDMTrainConfig
+    from odeplan.idm_training import train_idm
     from odeplan.train import train_world_model
     from odeplan.world import ODEWorld
 

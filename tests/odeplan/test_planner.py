@@ -9,7 +9,8 @@ import torch
 from odeplan import checkpoint
 from odeplan.backbones.state import StateBackbone
 from odeplan.exceptions import UsageError
-from odeplan.idm import ActionLayout, IDMConfig, IDMTrainConfig, InverseDynamics, labels, load_idm, save_idm
+from odeplan.idm import ActionLayout, IDMConfig, IDMTrainConfig, InverseDynamics, load_idm, save_idm
+from odeplan.idm_training import labels
 from odeplan.planner import Plan, Planner, PlannerConfig
 from odeplan.ptflow import ModelConfig, PTFlow
 from odeplan.world import ODEWorld

@@ -145,7 +145,8 @@ def test_a_missing_key_names_the_keys_the_file_has(tmp_path, capsys):
 
 
 def test_observation_noise_copies_perturb_the_inputs_and_keep_the_labels(tmp_path):
-    from odeplan.idm import IDMConfig, IDMTrainConfig, build_dataset
+    from odeplan.idm import IDMConfig, IDMTrainConfig
+    from odeplan.idm_training import build_dataset
     from odeplan.world import ODEWorld
 
     data = libero_file(tmp_path / "libero.hdf5", n=3, t=20)
