@@ -90,7 +90,10 @@ class IDMConfig:
     cloning head does), so a planner and its baseline differ only in plan against goal;
     goal: they see the goal's tokens too (then the plan is all a planner has over BC);
     method and step [τ]: the ODE solver the plans are made with, in training and in
-    closed loop alike (2 RK4 steps over the 0.25 horizon by default)."""
+    closed loop alike (2 RK4 steps over the 0.25 horizon by default); members: MLPs trained
+    side by side on the same data from different initialisations and minibatches, whose
+    targets are averaged (an ensemble: one head's seed-to-seed spread in closed loop is
+    several points of success under the disturbances)."""
 
     mode: str = "sequential"
     subgoals: int = 5
@@ -103,6 +106,7 @@ class IDMConfig:
     method: str = "rk4"
     step: float = 0.125
     proprio_keys: tuple[str, ...] = PROPRIO_KEYS
+    members: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "proprio_keys", tuple(self.proprio_keys))  # JSON gives a list
@@ -114,6 +118,8 @@ class IDMConfig:
             raise UsageError("subgoals must be ≥ 1 and spacing, single_tau positive")
         if self.hidden < 1 or self.depth < 1:
             raise UsageError("hidden and depth must be ≥ 1")
+        if not 1 <= self.members <= 32:
+            raise UsageError(f"members must be in 1…32, got {self.members}")
 
     @property
     def taus(self) -> np.ndarray:
@@ -153,7 +159,9 @@ class IDMTrainConfig:
 
 
 class InverseDynamics(nn.Module):
-    """inputs (B, F) → standardised targets (B, n + 1, 8); ``targets`` undoes the scaling."""
+    """inputs (B, F) → standardised targets (B, n + 1, 8); ``targets`` undoes the scaling.
+    ``net`` is the MLP (the first member of an ensemble, ``extra`` the others); with several
+    members the output is their mean."""
 
     in_mean: torch.Tensor
     in_std: torch.Tensor
@@ -172,19 +180,37 @@ class InverseDynamics(nn.Module):
         super().__init__()
         self.config, self.in_dim = config, int(in_dim)
         self.layout = layout or ActionLayout()
-        out = self.layout.dim * (config.subgoals + 1)
-        layers: list[nn.Module] = []
-        width = in_dim
-        for _ in range(config.depth):
-            layers += [nn.Linear(width, config.hidden), nn.GELU()]
-            width = config.hidden
-        layers.append(nn.Linear(width, out))
-        self.net = nn.Sequential(*layers)
+        self.net = self._mlp()
+        self.extra = nn.ModuleList(self._mlp() for _ in range(config.members - 1))
         for name in ("in_mean", "in_std", "out_mean", "out_std", "proprio_mean", "proprio_std"):
             self.register_buffer(name, torch.as_tensor(np.asarray(stats[name]), dtype=torch.float32))
 
+    def _mlp(self) -> nn.Sequential:
+        layers: list[nn.Module] = []
+        width = self.in_dim
+        for _ in range(self.config.depth):
+            layers += [nn.Linear(width, self.config.hidden), nn.GELU()]
+            width = self.config.hidden
+        layers.append(nn.Linear(width, self.layout.dim * (self.config.subgoals + 1)))
+        return nn.Sequential(*layers)
+
+    @property
+    def members(self) -> list[nn.Module]:
+        """The MLPs whose outputs are averaged (one for a plain head)."""
+        return [self.net, *self.extra]
+
+    def member(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Member k's standardised targets (B, n + 1, dim) alone, as it is trained."""
+        y = self.members[k]((x - self.in_mean) / self.in_std)
+        return y.view(x.shape[0], self.config.subgoals + 1, self.layout.dim)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.net((x - self.in_mean) / self.in_std)
+        xs = (x - self.in_mean) / self.in_std
+        y = self.net(xs)
+        if len(self.extra):
+            for mlp in self.extra:
+                y = y + mlp(xs)
+            y = y / self.config.members
         return y.view(x.shape[0], self.config.subgoals + 1, self.layout.dim)
 
     def targets(self, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:

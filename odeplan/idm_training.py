@@ -127,9 +127,12 @@ def train_idm(
     rows = []
     loss = torch.tensor(0.0)
     for step in tqdm(range(1, train.steps + 1), desc=f"train-idm {config.mode}", disable=not progress):
-        idx = torch.randint(len(xt), (train.batch,), generator=gen).to(device)  # drawn on the host: one stream
-        xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen).to(device)
-        loss = nn.functional.mse_loss(net(xb), yt[idx])
+        terms = []
+        for k in range(config.members):  # each member its own minibatch and noise, from one stream
+            idx = torch.randint(len(xt), (train.batch,), generator=gen).to(device)  # drawn on the host
+            xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen).to(device)
+            terms.append(nn.functional.mse_loss(net.member(k, xb), yt[idx]))
+        loss = terms[0] if len(terms) == 1 else torch.stack(terms).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -207,6 +207,7 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
     world = ODEWorld.load(args.world)
     config = IDMConfig(
         mode=args.mode, hidden=args.hidden, observation=not args.no_observation, goal=not args.no_goal, step=args.step,
+        members=args.members,
         **({"proprio_keys": args.state_keys} if args.state_keys else {}),
     )  # fmt: skip
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed, obs_noise=args.obs_noise,

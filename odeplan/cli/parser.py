@@ -277,6 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-goal", action="store_true", help="the head sees the plan without the goal's tokens")
     p.add_argument("--step", type=positive_float, default=0.125, help="the planning ODE solver's step in τ")
     p.add_argument(
+        "--members", type=positive_int, default=1,
+        help="an ensemble: MLPs trained side by side from different initialisations, their targets averaged",
+    )  # fmt: skip
+    p.add_argument(
         "--state-keys",
         type=key_list,
         default=None,

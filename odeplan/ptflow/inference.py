@@ -145,37 +145,46 @@ def encode(encoder: Any, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
 
 
 def _head_weights(head: Any) -> dict[str, Any]:
-    """The head's MLP with its output scaling folded into the last layer and the GELUs'
-    factors into the layers around them (``_gelu``). The input standardisation stays a
-    subtraction and a division: folded into the first layer, x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ)
-    cancels large terms where σ is small against μ and loses float32 digits (1e-5 rad)."""
-    layers = [m for m in head.net if isinstance(m, nn.Linear)]
-    acts = [m for m in head.net if not isinstance(m, nn.Linear)]
-    if not all(isinstance(a, nn.GELU) and a.approximate == "none" for a in acts) or len(acts) != len(layers) - 1:
-        raise TypeError("the head's inference form expects Linear layers with exact GELUs between them")
-    weights = [_t(m) for m in layers]
-    wt, b = weights[-1]
-    assert b is not None
+    """The head's MLPs, each with the output scaling and its share 1/members of the mean
+    folded into its last layer and the GELUs' factors into the layers around them
+    (``_gelu``). The input standardisation stays a subtraction and a division: folded into
+    the first layer, x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ) cancels large terms where σ is small
+    against μ and loses float32 digits (1e-5 rad)."""
     shape = (head.config.subgoals + 1, head.layout.dim)
-    out_std = torch.broadcast_to(head.out_std.detach(), shape).reshape(-1)
-    out_mean = torch.broadcast_to(head.out_mean.detach(), shape).reshape(-1)
-    weights[-1] = (wt * out_std, b * out_std + out_mean)
-    last = len(weights) - 1
-    return {"mean": head.in_mean.detach(), "std": head.in_std.detach(),
-            "layers": [_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
-                       for i, w in enumerate(weights)]}  # fmt: skip
+    share = 1.0 / len(head.members)
+    out_std = torch.broadcast_to(head.out_std.detach(), shape).reshape(-1) * share
+    out_mean = torch.broadcast_to(head.out_mean.detach(), shape).reshape(-1) * share
+    members = []
+    for mlp in head.members:
+        layers = [m for m in mlp if isinstance(m, nn.Linear)]
+        acts = [m for m in mlp if not isinstance(m, nn.Linear)]
+        if not all(isinstance(a, nn.GELU) and a.approximate == "none" for a in acts) or len(acts) != len(layers) - 1:
+            raise TypeError("the head's inference form expects Linear layers with exact GELUs between them")
+        weights = [_t(m) for m in layers]
+        wt, b = weights[-1]
+        assert b is not None
+        weights[-1] = (wt * out_std, b * out_std + out_mean)
+        last = len(weights) - 1
+        members.append([_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
+                        for i, w in enumerate(weights)])  # fmt: skip
+    return {"mean": head.in_mean.detach(), "std": head.in_std.detach(), "members": members}
 
 
 def head_targets(head: Any, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the MLP in physical
-    units, its first ``relative_dims`` values then measured from ``reference`` (B, relative_dims)."""
+    """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the MLPs in physical
+    units, summed (each carries its share of the mean), the first ``relative_dims`` values then
+    measured from ``reference`` (B, relative_dims)."""
     w = prepared(head, _head_weights)
-    layers = w["layers"]
-    x = (x - w["mean"]) / w["std"]
-    for wt, b in layers[:-1]:
-        x = _gelu(torch.addmm(b, x, wt))
-    wt, b = layers[-1]
-    y = torch.addmm(b, x, wt).view(x.shape[0], head.config.subgoals + 1, head.layout.dim)
+    xs = (x - w["mean"]) / w["std"]
+    y: torch.Tensor | None = None
+    for layers in w["members"]:
+        h = xs
+        for wt, b in layers[:-1]:
+            h = _gelu(torch.addmm(b, h, wt))
+        wt, b = layers[-1]
+        y = torch.addmm(b, h, wt) if y is None else torch.addmm(y + b, h, wt)
+    assert y is not None
+    y = y.view(x.shape[0], head.config.subgoals + 1, head.layout.dim)
     y[..., : head.layout.relative_dims] += reference.unsqueeze(1)
     return y
 

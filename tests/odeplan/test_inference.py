@@ -91,11 +91,13 @@ def test_a_dense_rk4_plan_through_the_inference_forms_matches_the_modules():
     torch.testing.assert_close(fast, reference.detach(), **TOL)
 
 
-def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics():
+@pytest.mark.parametrize("members", [1, 3])
+def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics(members):
     """Inputs that barely vary around a large mean (a block's height, a finger) are where a
-    standardisation folded into the first layer would cancel float32 digits."""
+    standardisation folded into the first layer would cancel float32 digits. An ensemble's
+    inference form sums its members with the mean's shares folded in."""
     rng = np.random.default_rng(0)
-    config = IDMConfig(mode="sequential", hidden=32, depth=3)
+    config = IDMConfig(mode="sequential", hidden=32, depth=3, members=members)
     in_dim, out = 20, (config.subgoals + 1, 8)
 
     def stats() -> dict[str, np.ndarray]:

@@ -184,6 +184,32 @@ def test_head_checkpoint_round_trip_and_world_check(tmp_path):
         load_idm(world_dir)
 
 
+def test_an_ensemble_head_averages_its_members_and_keeps_the_checkpoint_format(tmp_path):
+    """A head of three MLPs gives the mean of its members' targets, in training form and in
+    inference form, and survives a checkpoint round trip; a plain head's weights carry no
+    ensemble keys, so the heads saved before ensembles existed still load."""
+    world = tiny_world()
+    plain = tiny_head(world)
+    assert not [k for k in plain.state_dict() if k.startswith("extra")]
+    config = IDMConfig(mode="sequential", hidden=16, depth=2, members=3)
+    torch.manual_seed(2)
+    head = InverseDynamics(config, plain.in_dim, {k: np.asarray(v) for k, v in plain.stats().items()}).eval()
+    x, reference = torch.randn(4, head.in_dim), torch.randn(4, 7)
+    members = torch.stack([head.member(k, x) for k in range(3)])
+    assert members.std(0).mean() > 0.01  # different initialisations, different members
+    torch.testing.assert_close(head(x), members.mean(0))
+    with torch.inference_mode():
+        fast = head.targets(x, reference)
+    torch.testing.assert_close(fast, head.targets(x, reference).detach(), rtol=1e-5, atol=1e-5)
+    world_dir = checkpoint.save(tmp_path / "world", {"x": 1}, world.model.state_dict())
+    save_idm(head, tmp_path / "idm", world_dir, IDMTrainConfig())
+    loaded = load_idm(tmp_path / "idm", world_dir)
+    assert loaded.config.members == 3
+    torch.testing.assert_close(loaded(x), head(x))
+    with pytest.raises(UsageError, match="members must be in 1…32, got 0"):
+        IDMConfig(members=0)
+
+
 def test_missing_goal_and_bad_observation_give_typed_errors():
     world = tiny_world()
     planner = Planner(world, tiny_head(world))
