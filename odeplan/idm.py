@@ -141,6 +141,10 @@ class IDMTrainConfig:
     # (relative ones measured from the noisy joint positions the head will see).
     obs_noise: tuple[tuple[str, float], ...] = ()
     obs_noise_copies: int = 0
+    # The share of training samples whose world-model features (the plan) are replaced by their
+    # mean, so the head cannot lean on the plan alone where the plan is off (states the world
+    # model never saw); 0 for the behaviour-cloning head, which has no plan.
+    plan_dropout: float = 0.0
     device: str = "cpu"  # where the head trains and the frozen world model makes its features
 
     def __post_init__(self) -> None:
@@ -150,6 +154,8 @@ class IDMTrainConfig:
                 f"steps must be ≥ 10 and batch ≥ 1, lr positive, proprio_noise ≥ 0; got steps {self.steps}, "
                 f"batch {self.batch}, lr {self.lr}, proprio_noise {self.proprio_noise}"
             )
+        if not 0.0 <= self.plan_dropout < 1.0:
+            raise UsageError(f"plan_dropout must be in [0, 1), got {self.plan_dropout}")
         object.__setattr__(self, "obs_noise", tuple((str(k), float(v)) for k, v in self.obs_noise))
         if self.obs_noise_copies < 0 or any(not (np.isfinite(v) and v >= 0) for _, v in self.obs_noise):
             raise UsageError(f"obs_noise stds must be finite and >= 0 and obs_noise_copies >= 0, got "

@@ -25,6 +25,7 @@ from odeplan.idm import (
     IDMConfig,
     IDMTrainConfig,
     InverseDynamics,
+    context_features,
     plan_features,
     proprio,
     save_idm,
@@ -70,7 +71,10 @@ def build_dataset(
                 k: v + rng.normal(0.0, noise[k], v.shape) if k in noise else v for k, v in episode.obs.items()
             }  # fmt: skip
             s = world.tokens(obs)
-            feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
+            goals = g.expand(s.shape[0], *g.shape[1:])
+            feats, _ = plan_features(world, config, s, goals)
+            seen = context_features(config, s, goals)  # the plan's columns follow these (bc: no plan)
+            context = feats.shape[1] if config.mode == "bc" else sum(t.shape[1] for t in seen)
             p = proprio(obs, config.proprio_keys)
             xs.append(np.concatenate([feats.cpu().numpy(), p], axis=1))
             ps.append(p)
@@ -79,7 +83,7 @@ def build_dataset(
     if layout is None:
         raise UsageError(f"{path} holds no episodes")
     return {"x": np.concatenate(xs), "y": np.concatenate(ys), "proprio": np.concatenate(ps),
-            "layout": dataclasses.asdict(layout)}  # fmt: skip
+            "layout": dataclasses.asdict(layout), "plan_columns": (context, feats.shape[1])}  # fmt: skip
 
 
 def train_idm(
@@ -121,6 +125,8 @@ def train_idm(
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=pct)
     noise = torch.zeros(x.shape[1], device=device)
     noise[-n_proprio:] = train.proprio_noise * net.in_std[-n_proprio:]
+    first, end = dataset["plan_columns"]  # the world model's part of the input (none for bc)
+    plan_mean = net.in_mean[first:end]
     gen = torch.Generator().manual_seed(train.seed)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -131,6 +137,9 @@ def train_idm(
         for k in range(config.members):  # each member its own minibatch and noise, from one stream
             idx = torch.randint(len(xt), (train.batch,), generator=gen).to(device)  # drawn on the host
             xb = xt[idx] + noise * torch.randn(train.batch, x.shape[1], generator=gen).to(device)
+            if train.plan_dropout > 0 and end > first:  # the plan hidden: its training mean
+                hide = (torch.rand(train.batch, generator=gen) < train.plan_dropout).to(device)
+                xb[hide, first:end] = plan_mean
             terms.append(nn.functional.mse_loss(net.member(k, xb), yt[idx]))
         loss = terms[0] if len(terms) == 1 else torch.stack(terms).mean()
         opt.zero_grad(set_to_none=True)

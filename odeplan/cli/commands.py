@@ -211,7 +211,8 @@ def cmd_train_idm(args: argparse.Namespace) -> int:
         **({"proprio_keys": args.state_keys} if args.state_keys else {}),
     )  # fmt: skip
     train = IDMTrainConfig(steps=args.steps, lr=args.lr, seed=args.seed, obs_noise=args.obs_noise,
-                           obs_noise_copies=args.obs_noise_copies, device=args.device)  # fmt: skip
+                           obs_noise_copies=args.obs_noise_copies, plan_dropout=args.plan_dropout,
+                           device=args.device)  # fmt: skip
     result = train_idm(world, args.world, args.data, args.out, config, train, progress=not args.quiet)
     print(table([[k, v] for k, v in result.items()], [f"inverse dynamics ({args.mode})", "value"]))
     write_json(args.json, result)

@@ -294,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="observation noise in the data, std per key in its units, e.g. joint_states=0.001,object_state=0.003",
     )
     p.add_argument("--obs-noise-copies", type=int, default=0, help="noisy copies of every frame (with --obs-noise)")
+    p.add_argument(
+        "--plan-dropout", type=float, default=0.0,
+        help="share of training samples whose plan features are hidden (set to their mean)",
+    )  # fmt: skip
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)

@@ -54,10 +54,13 @@ def test_collect_train_train_idm_run_chain(tmp_path):
     for mode in ("sequential", "bc"):
         out = runs / ("bc" if mode == "bc" else f"idm-{mode}")
         argv = ["train-idm", "--world", str(world / "checkpoint"), "--data", str(data), "--out", str(out)]
-        members = ["--members", "2"] if mode == "bc" else []  # an ensemble baseline, run below
+        # an ensemble baseline, and a planner's head trained with its plan hidden on half the samples
+        members = ["--members", "2"] if mode == "bc" else ["--plan-dropout", "0.5"]
         assert main([*argv, "--mode", mode, "--steps", "20", "--quiet", "--device", "auto", *members]) == 0
         assert (out / "checkpoint" / "model.safetensors").exists()
-        assert json.loads((out / "checkpoint" / "config.json").read_text())["idm"]["members"] == (2 if members else 1)
+        saved = json.loads((out / "checkpoint" / "config.json").read_text())
+        assert saved["idm"]["members"] == (2 if mode == "bc" else 1)
+        assert saved["train"]["plan_dropout"] == (0.0 if mode == "bc" else 0.5)
         # inputs that never varied (the goal's block height, its fingers) get unit std, not the floor
         std = json.loads((out / "checkpoint" / "config.json").read_text())["stats"]["in_std"]
         assert min(std) >= 1e-3 and 1.0 in std and 18 + 14 in [i for i, v in enumerate(std) if v == 1.0]

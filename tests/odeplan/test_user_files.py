@@ -17,6 +17,7 @@ import pytest
 
 from odeplan.cli import main
 from odeplan.data import EpisodeReader
+from odeplan.exceptions import UsageError
 from odeplan.planner import Planner
 
 
@@ -163,3 +164,15 @@ def test_observation_noise_copies_perturb_the_inputs_and_keep_the_labels(tmp_pat
     gap = noisy["proprio"][t : 2 * t, :7] - noisy["proprio"][:t, :7]
     assert np.std(gap) == pytest.approx(0.01, rel=0.25)  # [rad] on the joints, nothing on the fingers
     np.testing.assert_array_equal(noisy["proprio"][t : 2 * t, 7:], noisy["proprio"][:t, 7:])
+    # the plan's columns: the world model's z_t and v_θ, after the observation's and goal's tokens
+    first, end = clean["plan_columns"]
+    latent = world.model.config.latent_tokens * world.model.config.latent_dim
+    assert end - first == 2 * latent and first == clean["x"].shape[1] - 2 * latent - clean["proprio"].shape[1]
+    from odeplan.idm import plan_features
+
+    episode = EpisodeReader(data).episode(0)
+    s, g = world.tokens(episode.obs), world.tokens({k: v[-1:] for k, v in episode.obs.items()})
+    feats, _ = plan_features(world, config, s, g.expand(s.shape[0], *g.shape[1:]))
+    np.testing.assert_allclose(clean["x"][:t, first:end], feats[:, first:].numpy(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(UsageError, match=r"plan_dropout must be in \[0, 1\), got 1.0"):
+        IDMTrainConfig(plan_dropout=1.0)
