@@ -19,6 +19,14 @@ from odeplan.solvers import integrate
 TOL = {"rtol": 1e-5, "atol": 1e-6}
 
 
+def close_at_scale(actual: torch.Tensor, expected: torch.Tensor) -> None:
+    """float32 agreement for sums of large terms: an element that cancels to a small value
+    keeps the rounding of the terms, so the absolute tolerance follows the output's scale
+    (one part in 10⁶ of its largest value; the field's outputs reach about 30 here)."""
+    scale = max(1.0, float(expected.abs().max()))
+    torch.testing.assert_close(actual, expected, rtol=TOL["rtol"], atol=TOL["atol"] * scale)
+
+
 def scrambled(module: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
     torch.manual_seed(seed)
     with torch.no_grad():
@@ -56,14 +64,14 @@ def test_the_frozen_field_gives_the_velocity_field_and_follows_a_weight_change()
 
     for rows in (slice(0, 1), slice(0, 3)):
         for tau in (0.0, 0.05, 0.125, 0.25):
-            torch.testing.assert_close(*both(rows, tau), **TOL)
+            close_at_scale(*both(rows, tau))
     before, _ = both(slice(0, 3), 0.05)
     opt = torch.optim.SGD(model.velocity.parameters(), lr=0.5)
     model.velocity(z.view(3, 2, 8), torch.full((3,), 0.05), z_0, c).square().sum().backward()
     opt.step()  # changes every weight in place: the kept copies and FiLM terms must follow
     after, module = both(slice(0, 3), 0.05)
     assert not torch.allclose(after, before, atol=1e-3)
-    torch.testing.assert_close(after, module, **TOL)
+    close_at_scale(after, module)
 
 
 def test_the_frozen_fields_store_of_film_terms_stays_bounded_under_many_taus():
