@@ -66,6 +66,14 @@ def int_list(text: str) -> tuple[int, ...]:
     return _integers(text, 0, "frame indices")
 
 
+def str_pair(text: str) -> tuple[str, str]:
+    """Two comma-separated paths, e.g. ``a.json,b.json``."""
+    items = [i.strip() for i in text.split(",")]
+    if len(items) != 2 or not all(items):
+        raise argparse.ArgumentTypeError(f"expected two comma-separated paths A,B, got {text!r}")
+    return items[0], items[1]
+
+
 def key_values(text: str) -> tuple[tuple[str, float], ...]:
     """Comma-separated ``key=number`` pairs, e.g. ``joint_states=0.001,object_state=0.003``."""
     pairs = []

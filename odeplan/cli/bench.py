@@ -23,6 +23,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _bench_robust(args)
     if args.what == "envs":
         return _bench_envs(args)
+    if args.what == "compare":
+        return _bench_compare(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -91,6 +93,28 @@ def _bench_robust(args: argparse.Namespace) -> int:
           f"magnitudes × {result['scale']:g}")  # fmt: skip
     print(table(rows, ["disturbance", "success", "ratio to nominal", "time to success s", "limit violations",
                        "faults", "diverged", "missed deadlines"]))  # fmt: skip
+    write_json(args.json, result)
+    return 0
+
+
+def _bench_compare(args: argparse.Namespace) -> int:
+    from sims.bench.compare import compare_runs
+
+    if args.runs is None:
+        raise UsageError("bench compare needs --runs A.json,B.json (two `bench robust` JSONs on the same seeds)")
+    result = compare_runs(*args.runs)
+    a, b = result["a"], result["b"]
+    print(f"A = {a['policy']} ({a['mode']}, {a['checkpoint']}), B = {b['policy']} ({b['mode']}, {b['checkpoint']})")
+    print(f"{result['task']}, {result['episodes']} seeds from {result['seed']}, magnitudes × {result['scale']:g}")
+    rows = [[name, f["a"], f["b"], f"{f['difference']:+.2f}",
+             "" if f["standard_error"] is None else f"{f['standard_error']:.2f}", len(f["only_a"]), len(f["only_b"]),
+             f"{f['limit_violations'][0]} / {f['limit_violations'][1]}"]
+            for name, f in result["families"].items()]  # fmt: skip
+    print(table(rows, ["disturbance", "A success", "B success", "A − B", "paired s.e.", "seeds only A",
+                       "seeds only B", "limit violations A / B"]))  # fmt: skip
+    for side in ("a", "b"):
+        if result[f"only_in_{side}"]:
+            print(f"only in {side.upper()}: {', '.join(result[f'only_in_{side}'])}")
     write_json(args.json, result)
     return 0
 

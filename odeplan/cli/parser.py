@@ -25,6 +25,7 @@ from odeplan.cli.args import (
     positive_float,
     positive_int,
     rate_arg,
+    str_pair,
     task_name,
     window_arg,
 )
@@ -88,8 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust, envs")
-    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust", "envs"))
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust, envs; "
+                       "compare: two robust runs")  # fmt: skip
+    p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust", "envs",
+                                    "compare"))  # fmt: skip
+    p.add_argument("--runs", type=str_pair, default=None, help="compare: A.json,B.json of bench robust (A − B)")
     p.add_argument("--task", type=task_name, default=None,
                    help="sim: the task (push); experts: one task; replan, robust: the task (push)")  # fmt: skip
     p.add_argument("--policy", choices=("planner", "bc", "expert"), default="planner", help="robust: who drives")
