@@ -112,6 +112,8 @@ def _bench_compare(args: argparse.Namespace) -> int:
             for name, f in result["families"].items()]  # fmt: skip
     print(table(rows, ["disturbance", "A success", "B success", "A − B", "paired s.e.", "seeds only A",
                        "seeds only B", "limit violations A / B"]))  # fmt: skip
+    if result["latency"][0] != result["latency"][1]:
+        print(f"latency differs: A {result['latency'][0]}, B {result['latency'][1]}")
     for side in ("a", "b"):
         if result[f"only_in_{side}"]:
             print(f"only in {side.upper()}: {', '.join(result[f'only_in_{side}'])}")

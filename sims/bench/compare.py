@@ -57,7 +57,8 @@ def paired(a: list[int], b: list[int]) -> dict[str, Any]:
 def compare_runs(a_path: str | Path, b_path: str | Path) -> dict[str, Any]:
     """Per family (the nominal run first), A's and B's success, A − B and its paired standard
     error, and the seeds only one of them succeeded on. Both runs must share the task, the
-    seeds and the scale of the disturbances; families only one of them ran are listed apart."""
+    seeds and the scale of the disturbances; families only one of them ran are listed apart.
+    Their latencies may differ (a measured run against a fixed one): both are given."""
     a, b = load_run(a_path), load_run(b_path)
     differ = {k: (a.get(k), b.get(k)) for k in SAME if a.get(k) != b.get(k)}
     if differ:
@@ -79,4 +80,5 @@ def compare_runs(a_path: str | Path, b_path: str | Path) -> dict[str, Any]:
         "b": {"path": str(b_path), "policy": b.get("policy"), "mode": b.get("mode"), "checkpoint": b.get("checkpoint")},
         "task": a["task"], "seed": a["seed"], "episodes": a["episodes"], "scale": a["scale"], "families": families,
         "only_in_a": sorted(set(rows_a) - set(rows_b)), "only_in_b": sorted(set(rows_b) - set(rows_a)),
+        "latency": [a.get("latency"), b.get("latency")],
     }  # fmt: skip

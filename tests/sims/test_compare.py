@@ -36,6 +36,14 @@ def test_the_difference_and_its_paired_standard_error_come_from_the_per_seed_out
     assert result["families"]["nominal"]["difference"] == 0 and result["families"]["nominal"]["standard_error"] == 0
     assert result["only_in_a"] == ["stale"] and result["only_in_b"] == ["shove"]
     assert "goal" not in result["families"]  # not applicable on either side
+    assert result["latency"] == [None, None]
+
+
+def test_runs_with_other_latencies_are_compared_and_the_difference_said(tmp_path, capsys):
+    a = robust_json(tmp_path / "a.json", {"nominal": [], "noise": []}, latency="measured")
+    b = robust_json(tmp_path / "b.json", {"nominal": [], "noise": [3000]}, latency="fixed 4.0 ms")
+    assert main(["bench", "compare", "--runs", f"{a},{b}", "--quiet"]) == 0
+    assert "latency differs: A measured, B fixed 4.0 ms" in capsys.readouterr().out
 
 
 def test_runs_on_other_seeds_or_without_per_seed_outcomes_are_refused(tmp_path):
@@ -66,7 +74,8 @@ def test_bench_compare_reads_what_bench_robust_writes(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert set(result["families"]) == {"nominal", "late"}
     assert all(f["difference"] == 0 and f["only_a"] == f["only_b"] == [] for f in result["families"].values())
-    assert "| late |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| late |" in printed and "latency differs" not in printed
     with pytest.raises(SystemExit):  # one path: refused by argparse
         main(["bench", "compare", "--runs", str(tmp_path / "a.json")])
     assert main(["bench", "compare"]) == 2  # no --runs: a usage error, said in one line
