@@ -43,15 +43,20 @@ def outcomes(row: dict[str, Any], seeds: range, where: str) -> list[int]:
     return [0 if s in failed else 1 for s in seeds]
 
 
-def paired(a: list[int], b: list[int]) -> dict[str, Any]:
-    """a − b in success rate with the paired standard error, and the seeds' indices where they differ."""
+def paired(a: list[int], b: list[int], seeds: range) -> dict[str, Any]:
+    """a − b in success rate with the paired standard error, and the seeds where they differ."""
     n = len(a)
     d = [x - y for x, y in zip(a, b, strict=True)]
     mean = sum(d) / n
     se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n) if n > 1 else None
     return {"a": sum(a) / n, "b": sum(b) / n, "difference": mean, "standard_error": se,
-            "only_a": [i for i, x in enumerate(d) if x > 0],
-            "only_b": [i for i, x in enumerate(d) if x < 0]}  # fmt: skip
+            "only_a": [s for s, x in zip(seeds, d, strict=True) if x > 0],
+            "only_b": [s for s, x in zip(seeds, d, strict=True) if x < 0]}  # fmt: skip
+
+
+def families(run: dict[str, Any]) -> dict[str, Any]:
+    """The nominal row and every applicable disturbance's row of one run, by name."""
+    return {"nominal": run["nominal"], **{k: v for k, v in run["disturbances"].items() if v.get("applicable", True)}}
 
 
 def compare_runs(a_path: str | Path, b_path: str | Path) -> dict[str, Any]:
@@ -65,20 +70,17 @@ def compare_runs(a_path: str | Path, b_path: str | Path) -> dict[str, Any]:
         said = ", ".join(f"{k} {x!r} against {y!r}" for k, (x, y) in differ.items())
         raise SimConfigError(f"bench compare: the two runs are not on the same seeds and magnitudes ({said})")
     seeds = range(int(a["seed"]), int(a["seed"]) + int(a["episodes"]))
-    rows_a = {"nominal": a["nominal"], **{k: v for k, v in a["disturbances"].items() if v.get("applicable", True)}}
-    rows_b = {"nominal": b["nominal"], **{k: v for k, v in b["disturbances"].items() if v.get("applicable", True)}}
-    families: dict[str, Any] = {}
+    rows_a, rows_b = families(a), families(b)
+    compared: dict[str, Any] = {}
     for name in [n for n in rows_a if n in rows_b]:
         p = paired(outcomes(rows_a[name], seeds, f"{a_path} ({name})"),
-                   outcomes(rows_b[name], seeds, f"{b_path} ({name})"))  # fmt: skip
-        p["only_a"] = [seeds[i] for i in p["only_a"]]
-        p["only_b"] = [seeds[i] for i in p["only_b"]]
+                   outcomes(rows_b[name], seeds, f"{b_path} ({name})"), seeds)  # fmt: skip
         p["limit_violations"] = [rows_a[name].get("limit_violations"), rows_b[name].get("limit_violations")]
-        families[name] = p
+        compared[name] = p
     return {
         "a": {"path": str(a_path), "policy": a.get("policy"), "mode": a.get("mode"), "checkpoint": a.get("checkpoint")},
         "b": {"path": str(b_path), "policy": b.get("policy"), "mode": b.get("mode"), "checkpoint": b.get("checkpoint")},
-        "task": a["task"], "seed": a["seed"], "episodes": a["episodes"], "scale": a["scale"], "families": families,
+        "task": a["task"], "seed": a["seed"], "episodes": a["episodes"], "scale": a["scale"], "families": compared,
         "only_in_a": sorted(set(rows_a) - set(rows_b)), "only_in_b": sorted(set(rows_b) - set(rows_a)),
         "latency": [a.get("latency"), b.get("latency")],
     }  # fmt: skip
