@@ -85,7 +85,7 @@ def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
 @pytest.mark.parametrize(("task", "floor"), [("push", 0.75), ("pickplace", 0.875)])
 def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
     """The shipped camera checkpoints: 96×96 frames and proprioception, no object pose read (over
-    50 choice seeds, velocity head: Push 0.92, PickPlace 1.00; 100 report seeds 0.89 and 1.00)."""
+    50 choice seeds, velocity head: Push 0.98, PickPlace 1.00; 100 report seeds 0.97 and 1.00)."""
     from sims.core.drivers import checkpoint_image_size, shipped_checkpoint
 
     checkpoint = shipped_checkpoint(task, "pixels")
@@ -95,6 +95,22 @@ def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
     assert result["obs"] == "pixels"
     assert result["success_rate"] >= floor, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
+
+
+@pytest.mark.slow
+def test_shipped_push_pixel_planner_survives_a_knocked_camera():
+    """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
+    taken before: the Push estimator, fine-tuned on knocked-camera demonstrations, still places
+    the block (choice seeds 1000-1009: 9 of 10; the estimator shipped before it 7 of 10, and 0.62
+    against 0.99 on the report seeds)."""
+    from sims.bench.robust import bench_robust
+    from sims.core.drivers import shipped_checkpoint
+
+    result = bench_robust("push", "planner", "velocity", shipped_checkpoint("push", "pixels"), "camera", episodes=10,
+                          seed=1000, progress=False, latency_ms=4.0)  # fmt: skip
+    knocked = result["disturbances"]["camera"]
+    assert knocked["success_rate"] >= 0.8, knocked["failed_seeds"]
+    assert knocked["limit_violations"] == 0 and knocked["faults"] == 0 and knocked["diverged"] == 0
 
 
 def test_bench_replan_times_every_shipped_head_from_a_real_observation():
