@@ -231,3 +231,25 @@ def test_init_with_no_steps_carries_an_estimator_over_to_a_teacher(camera_checkp
     torch.testing.assert_close(after, before, atol=1e-5, rtol=0)
     report = json.loads((tmp_path / "again" / "camera_report.json").read_text())
     assert report["init"] == str(ck) and report["steps"] == 0
+
+
+@pytest.mark.parametrize("task", ["push", "pickplace"])
+def test_shipped_camera_checkpoints_run_their_teachers_current_world_model_and_heads(task):
+    """A camera checkpoint holds copies of its state teacher's networks. When the state
+    checkpoint's heads are replaced, the copies must be too (they once lagged two generations:
+    Push displaced 0.40 from frames against 0.94 from the state). Equal up to the inputs that
+    never varied, which the copies give unit std (``unamplify_constant_inputs``)."""
+    from safetensors.torch import load_file
+
+    from odeplan.backbones.train_camera import CONSTANT_STD
+
+    root = Path(__file__).resolve().parents[2] / "odeplan" / "checkpoints"
+    teacher, camera = root / f"{task}-state", root / f"{task}-pixels"
+    for part in ("world", "idm-sequential", "idm-velocity", "bc"):
+        want = load_file(str(teacher / part / "model.safetensors"))
+        have = load_file(str(camera / part / "model.safetensors"))
+        assert set(have) == set(want), part
+        for name, tensor in want.items():
+            if name == "in_std":
+                tensor = torch.where(tensor <= CONSTANT_STD * (1 + 1e-4), torch.ones_like(tensor), tensor)
+            assert torch.equal(have[name], tensor), f"{camera.name}/{part}: {name} is not {teacher.name}'s"
