@@ -101,8 +101,8 @@ def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
 def test_shipped_push_pixel_planner_survives_a_knocked_camera():
     """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
     taken before: the Push estimator, fine-tuned on knocked-camera demonstrations, still places
-    the block (choice seeds 1000-1009: 9 of 10; the estimator shipped before it 7 of 10, and 0.62
-    against 0.99 on the report seeds)."""
+    the block (choice seeds 1000-1009: 9 of 10; the checkpoint shipped before it 7 of 10, its
+    estimator with today's heads 8 of 10; on the report seeds 0.99 against 0.62)."""
     from sims.bench.robust import bench_robust
     from sims.core.drivers import shipped_checkpoint
 
