@@ -102,16 +102,20 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     world = ODEWorld.load(args.checkpoint)
     out = Path(args.out)
-    episodes = list(EpisodeReader(args.data).episodes())
-    if not 0 <= args.episode < len(episodes):
-        raise UsageError(f"episode {args.episode} out of range; the file has {len(episodes)}")
-    stamps = [e.timestamps for e in episodes]
+    reader = EpisodeReader(args.data)
+    if not 0 <= args.episode < len(reader):
+        raise UsageError(f"episode {args.episode} out of range; the file has {len(reader)}")
+    shown = [args.episode] if args.latent_anchors else sorted({*range(min(len(reader), 6)), args.episode})
+    episodes = {i: reader.episode(i) for i in shown}  # only those drawn: a camera file is large to encode
+    stamps = {i: e.timestamps for i, e in episodes.items()}
     pixels = not isinstance(world.backbone, StateBackbone)
     with torch.inference_mode():
         if pixels:
-            tokens = [world.backbone.encode(torch.from_numpy(e.obs[world.image_key])).numpy() for e in episodes]
+            tokens = {
+                i: world.backbone.encode(torch.from_numpy(e.obs[world.image_key])).numpy() for i, e in episodes.items()
+            }
         else:
-            tokens = [world.backbone.encode(e.obs).numpy() for e in episodes]
+            tokens = {i: world.backbone.encode(e.obs).numpy() for i, e in episodes.items()}
     states, ts = tokens[args.episode], stamps[args.episode]
     pred, nearest = predicted_tokens(world, states, ts, args.anchor, args.frames, args.fps, args.backward)
     first: Path | None = None
@@ -124,15 +128,42 @@ def cmd_predict(args: argparse.Namespace) -> int:
         first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
     else:
         first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
+        scene = _predicted_scene_video(reader.env_args, world, episodes[args.episode].obs, pred, nearest, args)
+        if scene is not None:
+            print(f"wrote {scene}")
     if args.latent_anchors:  # one episode, from several frames (before and after a disturbance)
         second = plot_latents(out / "latents.png", world, [states], [ts], args.latent_anchors)
     else:
-        shown = range(min(len(tokens), 6))
         second = plot_latents(out / "latents.png", world, [tokens[i] for i in shown], [stamps[i] for i in shown])
     for written in (first, second):
         if written is not None:
             print(f"wrote {written}")
     return 0
+
+
+def _predicted_scene_video(
+    env_args: dict[str, Any], world: Any, obs: dict[str, Any], pred: Any, nearest: Any, args: argparse.Namespace
+) -> Path | None:  # fmt: skip
+    """A Panda episode predicted in state space: the recorded camera frames beside the scene
+    drawn in the predicted states (arm, gripper, objects and goal), from the same camera."""
+    from odeplan.predict import write_video
+
+    task = env_args.get("env_kwargs", {}).get("task") if env_args.get("type") == "odeplan" else None
+    groups = world.backbone.groups()
+    keys = ("joint_states", "gripper_states", "object_state")
+    if task is None or not all(k in groups for k in keys):
+        print("no scene video: the file is not a Panda task's, or the model does not predict the arm and objects")
+        return None
+    import torch
+
+    from sims.panda.state_view import render_states
+
+    decoded = world.backbone.decode(torch.from_numpy(pred))
+    key = world.image_key
+    size = int(obs[key].shape[1]) if key in obs else 96
+    predicted = render_states(task, {k: decoded[:, groups[k]] for k in keys}, size)
+    real = obs[key][nearest] if key in obs else render_states(task, {k: obs[k][nearest] for k in keys}, size)
+    return write_video(Path(args.out) / ("scene.gif" if args.gif else "scene.mp4"), real, predicted, args.fps)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

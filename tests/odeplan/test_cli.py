@@ -121,6 +121,7 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "10",
                  "--out", str(tmp_path / "p_state")]) == 0  # fmt: skip
     assert (tmp_path / "p_state" / "states.png").stat().st_size > 1000
+    assert (tmp_path / "p_state" / "scene.mp4").stat().st_size > 1000  # recorded | the predicted states drawn
     assert (tmp_path / "p_state" / "latents.png").stat().st_size > 1000
     argv = ["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--out", str(tmp_path / "p_two")]
     assert main([*argv, "--anchor", "5", "--latent-anchors", "0,5"]) == 0  # before and after a disturbance

@@ -67,6 +67,13 @@ class Task(ABC):
         """Move the goal (a target region, a plate) by ``offset`` (2,) [m]; False when it cannot."""
         return False
 
+    # --- drawing a state (``sims.panda.state_view``): the scene an observation describes ------
+    def pose_objects(self, model: mujoco.MjModel, data: mujoco.MjData, object_state: np.ndarray) -> bool:
+        """Put the objects and the goal where ``object_state`` (object_state_dim,) says, the
+        inverse of ``object_state`` (for drawing a predicted state, not for simulating on);
+        False when the task cannot."""
+        return False
+
 
 def place_free_body(data: mujoco.MjData, qpos: int, dof: int, xy: np.ndarray, z: float | None = None) -> None:
     """Put the free body at ``qpos`` to ``xy`` (and ``z``), at rest, keeping its orientation."""

@@ -81,3 +81,9 @@ class Drawer(Task):
         data.qpos[self._slide] = max(0.0, float(data.qpos[self._slide]) - float(np.linalg.norm(offset)))
         data.qvel[self._slide_dof] = 0.0
         return True
+
+    def pose_objects(self, model: mujoco.MjModel, data: mujoco.MjData, object_state: np.ndarray) -> bool:
+        hx, hy, _, opening = object_state  # the handle is the cabinet's, moved out by the opening
+        model.body_pos[self._cabinet, :2] = [hx + 0.125 + HANDLE_OFFSET + opening, hy]
+        data.qpos[self._slide] = np.clip(opening, 0.0, TRAVEL)
+        return True

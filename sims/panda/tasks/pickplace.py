@@ -75,3 +75,9 @@ class PickPlace(Task):
     def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
         model.body_pos[self._plate, :2] = np.clip(self.plate(model) + offset, [0.42, -0.22], [0.6, 0.22])
         return True
+
+    def pose_objects(self, model: mujoco.MjModel, data: mujoco.MjData, object_state: np.ndarray) -> bool:
+        x, y, z, yaw, px, py = object_state
+        data.qpos[self._qpos : self._qpos + 7] = [x, y, z, *yaw_quat(yaw)]
+        model.body_pos[self._plate, :2] = [px, py]
+        return True

@@ -75,3 +75,9 @@ class Push(Task):
     def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
         data.mocap_pos[self._mocap, :2] = np.clip(self.target(data) + offset, [0.40, -0.28], [0.70, 0.28])
         return True
+
+    def pose_objects(self, model: mujoco.MjModel, data: mujoco.MjData, object_state: np.ndarray) -> bool:
+        x, y, z, yaw, tx, ty = object_state
+        data.qpos[self._qpos : self._qpos + 7] = [x, y, z, *yaw_quat(yaw)]
+        data.mocap_pos[self._mocap, :2] = [tx, ty]
+        return True

@@ -47,3 +47,7 @@ class Reach(Task):
     def move_goal(self, model: mujoco.MjModel, data: mujoco.MjData, offset: np.ndarray) -> bool:
         data.mocap_pos[self._mocap, :2] = np.clip(self.goal_position(data)[:2] + offset, self.low[:2], self.high[:2])
         return True
+
+    def pose_objects(self, model: mujoco.MjModel, data: mujoco.MjData, object_state: np.ndarray) -> bool:
+        data.mocap_pos[self._mocap] = object_state
+        return True
