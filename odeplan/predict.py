@@ -75,10 +75,16 @@ def write_video(path: str | Path, real: np.ndarray, predicted: np.ndarray, fps: 
     return out
 
 
-def plot_states(path: str | Path, world: ODEWorld, real: np.ndarray, predicted: np.ndarray, fps: float) -> Path:
-    """Recorded and predicted state dimensions (in physical units) over time."""
+def plot_states(
+    path: str | Path, world: ODEWorld, real: np.ndarray, predicted: np.ndarray, fps: float,
+    estimated: np.ndarray | None = None,
+) -> Path:  # fmt: skip
+    """Recorded and predicted state dimensions (in physical units) over time; ``estimated``:
+    the tokens a camera model read off the recorded frames (its object dimensions differ
+    from the recorded ones by the estimator's error), drawn too."""
     plt = _pyplot()
     truth, pred = world.backbone.decode(torch.from_numpy(real)), world.backbone.decode(torch.from_numpy(predicted))
+    seen = None if estimated is None else world.backbone.decode(torch.from_numpy(estimated))
     dims = truth.shape[-1]
     cols = 4
     rows = -(-dims // cols)
@@ -89,6 +95,8 @@ def plot_states(path: str | Path, world: ODEWorld, real: np.ndarray, predicted: 
             ax.axis("off")
             continue
         ax.plot(time, truth[:, d], color="0.3", label="recorded")
+        if seen is not None:
+            ax.plot(time, seen[:, d], color="tab:blue", linewidth=0.8, label="read off the frames")
         ax.plot(time, pred[:, d], color="tab:orange", linestyle="--", label="predicted")
         ax.set_title(f"state dim {d}", fontsize=8)
         ax.tick_params(labelsize=7)

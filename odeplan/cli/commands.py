@@ -127,7 +127,11 @@ def cmd_predict(args: argparse.Namespace) -> int:
         real = episodes[args.episode].obs[world.image_key][nearest]
         first = write_video(out / ("predict.gif" if args.gif else "predict.mp4"), real, decoded, args.fps)
     else:
-        first = plot_states(out / "states.png", world, states[nearest], pred, args.fps)
+        recorded, estimated = states[nearest], None
+        teacher = getattr(world.backbone, "state", None)  # a camera model: the true state beside its reading
+        if teacher is not None and all(k in episodes[args.episode].obs for k in teacher.keys):
+            recorded, estimated = teacher.encode(episodes[args.episode].obs).numpy()[nearest], states[nearest]
+        first = plot_states(out / "states.png", world, recorded, pred, args.fps, estimated)
         scene = _predicted_scene_video(reader.env_args, world, episodes[args.episode].obs, pred, nearest, args)
         if scene is not None:
             print(f"wrote {scene}")

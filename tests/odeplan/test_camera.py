@@ -143,6 +143,22 @@ def test_obs_pixels_picks_or_checks_the_checkpoint(camera_checkpoint, capsys):
     assert summary["obs"] == "pixels" and summary["limit_violations"] == 0 and summary["diverged"] == 0
 
 
+def test_predict_draws_what_a_camera_model_predicts_beside_the_frames_it_read(camera_checkpoint, tmp_path):
+    import imageio.v2 as imageio
+
+    from odeplan.cli import main
+
+    out = tmp_path / "predict"
+    argv = ["predict", "--checkpoint", str(camera_checkpoint / "ck" / "world"), "--data",
+            str(camera_checkpoint / "push.hdf5"), "--episode", "1", "--frames", "12", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert (out / "states.png").stat().st_size > 1000 and (out / "latents.png").stat().st_size > 1000
+    frames = imageio.mimread(out / "scene.mp4", memtest=False)
+    assert len(frames) == 13
+    width = frames[0].shape[1]  # recorded | gap | predicted, each 32 pixels scaled to 256
+    assert frames[0].shape[0] == 256 and width == 2 * 256 + 16
+
+
 def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, tmp_path):
     """The graph takes the camera's tokens (the estimator runs in torch); the file export, whose
     runtime would read the object poses, is refused."""
