@@ -98,18 +98,21 @@ def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
 
 
 @pytest.mark.slow
-def test_shipped_push_pixel_planner_survives_a_knocked_camera():
+@pytest.mark.parametrize(("task", "floor"), [("push", 0.8), ("pickplace", 0.9)])
+def test_shipped_pixel_planner_survives_a_knocked_camera(task, floor):
     """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
-    taken before: the Push estimator, fine-tuned on knocked-camera demonstrations, still places
-    the block (choice seeds 1000-1009: 9 of 10; the checkpoint shipped before it 7 of 10, its
-    estimator with today's heads 8 of 10; on the report seeds 0.99 against 0.62)."""
+    taken before: the estimators, fine-tuned on knocked-camera demonstrations with random
+    shifts, still place the block or cube (choice seeds 1000-1009: Push 9 of 10, the checkpoint
+    shipped before it 7 of 10, its estimator with today's heads 8 of 10; PickPlace 10 of 10,
+    fine-tuned without the shifts 8 of 10. Report seeds: Push 0.99 against 0.62, PickPlace 0.96
+    against 0.60)."""
     from sims.bench.robust import bench_robust
     from sims.core.drivers import shipped_checkpoint
 
-    result = bench_robust("push", "planner", "velocity", shipped_checkpoint("push", "pixels"), "camera", episodes=10,
+    result = bench_robust(task, "planner", "velocity", shipped_checkpoint(task, "pixels"), "camera", episodes=10,
                           seed=1000, progress=False, latency_ms=4.0)  # fmt: skip
     knocked = result["disturbances"]["camera"]
-    assert knocked["success_rate"] >= 0.8, knocked["failed_seeds"]
+    assert knocked["success_rate"] >= floor, knocked["failed_seeds"]
     assert knocked["limit_violations"] == 0 and knocked["faults"] == 0 and knocked["diverged"] == 0
 
 
