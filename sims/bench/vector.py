@@ -6,13 +6,18 @@ The same seeds run with one environment in the main process (``--envs 1``, the l
 environment (timed before and after the others, their mean), the success rate, the mean
 batch size of the plans and how many episodes equal their one-environment run exactly (the
 same control steps, success, time and tracking error, bit for bit), for plans gathered from
-every environment ('all') and from those ready ('ready').
+every environment ('all') and from those ready ('ready'). Beside them, the ceiling of this
+machine: as many plain one-environment processes as it has CPU cores, sharing nothing, on the
+same seeds ('independent'). On two cores that is not 2×: each loop runs slower while the
+other core is busy too.
 A fixed charged latency (``latency_ms``) keeps the episodes independent
 of the machine's load; on ONNX Runtime they then match one environment exactly.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -34,13 +39,63 @@ def _ticker(bar: Any) -> Any:
     return lambda _result: bar.update(1)
 
 
+def _independent_share(
+    spec: tuple[str, str, str, Any, str, dict[str, Any], int], seeds: list[int], start: Any, out: Any
+) -> None:  # fmt: skip
+    """One of the independent processes: set up, wait for the others, run ``seeds`` with one
+    environment and send back (wall time, results)."""
+    from sims import registry
+    from sims.core.drivers import make_driver
+    from sims.core.loop import run_episode
+
+    task, policy, mode, checkpoint, backend, fixed, image_size = spec
+    env = registry.make_env(task, image_size=image_size)
+    try:
+        driver, _ = make_driver(policy, env, checkpoint, mode, backend, **fixed)
+        start.wait()
+        begin = time.perf_counter()
+        results = [run_episode(env, driver, s) for s in seeds]
+        for r in results:
+            r.frames = []
+        out.put((time.perf_counter() - begin, results))
+    finally:
+        env.close()
+
+
+def independent_processes(
+    spec: tuple[str, str, str, Any, str, dict[str, Any], int], seeds: list[int], processes: int
+) -> tuple[float, list[EpisodeResult]]:  # fmt: skip
+    """The machine's own ceiling for N environments: ``processes`` plain one-environment loops
+    (``odeplan run`` each, its seeds dealt round-robin), nothing shared, started together once
+    each has built its environment and planner. (The slowest one's wall time [s], the results
+    in seed order.)"""
+    ctx = mp.get_context("spawn")  # a fresh interpreter each: no torch state carried over a fork
+    start, out = ctx.Barrier(processes), ctx.Queue()
+    shares = [seeds[i::processes] for i in range(processes)]
+    procs = [ctx.Process(target=_independent_share, args=(spec, share, start, out)) for share in shares if share]
+    for proc in procs:
+        proc.start()
+    try:
+        parts = [out.get(timeout=3600) for _ in procs]
+    finally:
+        for proc in procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+    by_seed = {r.seed: r for _, results in parts for r in results}
+    return max(w for w, _ in parts), [by_seed[s] for s in seeds]
+
+
 def bench_envs(
     task: str = "push", policy: str = "planner", mode: str = "sequential", checkpoint: str | Path | None = None,
     envs: tuple[int, ...] = (1, 8, 32), episodes: int = 32, seed: int = 1000, latency_ms: float | None = 4.0,
     backend: str = "torch", gathers: tuple[str, ...] = ("all", "ready"), progress: bool = True,
+    independent: int | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Episodes per minute for each N in ``envs``, with each way of gathering plans in
-    ``gathers`` (``sims.core.vector.run_many``), on seeds ``seed …`` (see the module docstring)."""
+    ``gathers`` (``sims.core.vector.run_many``), on seeds ``seed …`` (see the module docstring),
+    and the ceiling the cores give: ``independent`` plain one-environment processes sharing
+    nothing (one per CPU core by default; 0: not timed)."""
     from sims import registry
     from sims.core.drivers import checkpoint_image_size, make_driver
     from sims.core.loop import run_episode
@@ -98,6 +153,16 @@ def bench_envs(
             "mean_batch": float(np.mean(batches)) if batches else 1.0,
             "same_as_one_env": sum(_same(a, b) for a, b in zip(results, reference, strict=True)),
         }
+    cores = (os.cpu_count() or 1) if independent is None else independent
+    if cores > 1:
+        spec = (task, policy, mode, checkpoint, backend, fixed, image_size)
+        wall, results = independent_processes(spec, seeds, cores)
+        assert reference is not None
+        rows[f"{cores} independent"] = {
+            "envs": cores, "gather": "independent", "wall_s": wall, "episodes_per_min": episodes / wall * 60.0,
+            "success_rate": summarise(results)["success_rate"], "mean_batch": 1.0,
+            "same_as_one_env": sum(_same(a, b) for a, b in zip(results, reference, strict=True)),
+        }  # fmt: skip
     rows["1"]["episodes_per_min"] = one = episodes / float(np.mean(one_walls)) * 60.0
     for row in rows.values():
         row["speedup"] = row["episodes_per_min"] / one

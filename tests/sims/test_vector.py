@@ -37,6 +37,21 @@ def test_experts_in_workers_give_the_episodes_of_one_environment():
     assert _outcomes(many) == _outcomes(one)
 
 
+def test_bench_envs_times_the_cores_own_ceiling_on_the_same_episodes():
+    """Beside N environments in workers, ``bench envs`` times as many plain one-environment
+    processes as asked, sharing nothing: the same seeds give the same episodes there too, so
+    the two speed-ups are over the same work."""
+    from sims.bench.vector import bench_envs
+
+    result = bench_envs("reach", "expert", envs=(1, 2), episodes=3, gathers=("ready",), progress=False, independent=2)
+    rows = result["rows"]
+    assert set(rows) == {"1", "2 ready", "2 independent"}
+    for row in rows.values():
+        assert row["same_as_one_env"] == 3 and row["episodes_per_min"] > 0 and row["speedup"] > 0
+    assert rows["2 independent"]["gather"] == "independent"
+    assert rows["1"]["speedup"] == pytest.approx(1.0)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="the onnx extra is not installed")
 def test_batched_plans_on_onnxruntime_give_exactly_the_episodes_of_one_environment():
