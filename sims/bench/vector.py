@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import queue
 import time
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sims.core.loop import EpisodeResult, summarise
-from sims.exceptions import SimConfigError
+from sims.exceptions import SimConfigError, SimError
 
 
 def _same(a: EpisodeResult, b: EpisodeResult) -> bool:
@@ -52,7 +53,7 @@ def _independent_share(
     env = registry.make_env(task, image_size=image_size)
     try:
         driver, _ = make_driver(policy, env, checkpoint, mode, backend, **fixed)
-        start.wait()
+        start.wait(timeout=600)  # a sibling that failed to start breaks the barrier instead of hanging it
         begin = time.perf_counter()
         results = [run_episode(env, driver, s) for s in seeds]
         for r in results:
@@ -75,8 +76,15 @@ def independent_processes(
     procs = [ctx.Process(target=_independent_share, args=(spec, share, start, out)) for share in shares if share]
     for proc in procs:
         proc.start()
+    parts: list[tuple[float, list[EpisodeResult]]] = []
     try:
-        parts = [out.get(timeout=3600) for _ in procs]
+        while len(parts) < len(procs):
+            try:
+                parts.append(out.get(timeout=2))
+            except queue.Empty:
+                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise SimError(f"an independent one-environment process failed (exit code {dead[0]})") from None
     finally:
         for proc in procs:
             proc.join(timeout=5)

@@ -52,6 +52,14 @@ def test_bench_envs_times_the_cores_own_ceiling_on_the_same_episodes():
     assert rows["1"]["speedup"] == pytest.approx(1.0)
 
 
+def test_an_independent_process_that_fails_raises_instead_of_hanging():
+    from sims.bench.vector import independent_processes
+    from sims.exceptions import SimError
+
+    with pytest.raises(SimError, match="independent one-environment process failed"):
+        independent_processes(("no-such-task", "expert", "sequential", None, "torch", {}, 0), [1, 2], 2)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="the onnx extra is not installed")
 def test_batched_plans_on_onnxruntime_give_exactly_the_episodes_of_one_environment():
