@@ -22,7 +22,8 @@ Besides, a PT-Flow model trained on every third frame is scored on the skipped f
 against linear interpolation given the same two frames (any temporal resolution).
 Scores count only frames the episodes have (``odeplan.evaluate``); the goal-copy
 baseline stands beside copying and linear extrapolation. State observations are scored
-in the normalised state space, overall and per observation key. With an image backbone
+in the normalised state space (mean and std of the training episodes only), overall and
+per observation key. With an image backbone
 (``--backbone DIR``) the MSE figures are in its feature space, and, where the backbone
 has a pixel decoder (the convolutional one), every prediction is also decoded and
 scored in PSNR and SSIM against the recorded frames.
@@ -91,15 +92,19 @@ class Split:
     frames: list[np.ndarray] | None = None
 
 
+def split_cuts(n: int) -> dict[str, slice]:
+    """The three splits of ``n`` episodes in file order: train 80 %, validation and test a tenth each."""
+    if n < 3:
+        raise UsageError(f"bench world-model needs at least 3 episodes (train, validation, test), got {n}")
+    held = max(1, n // 10)
+    return {"train": slice(0, n - 2 * held), "validation": slice(n - 2 * held, n - held), "test": slice(n - held, n)}
+
+
 def split_episodes(
     episodes: list[np.ndarray], stamps: list[np.ndarray], frames: list[np.ndarray] | None = None
 ) -> dict[str, Split]:
     """train (the first 80 %), validation (the next tenth) and test (the last tenth), in file order."""
-    n = len(episodes)
-    if n < 3:
-        raise UsageError(f"bench world-model needs at least 3 episodes (train, validation, test), got {n}")
-    held = max(1, n // 10)
-    cuts = {"train": slice(0, n - 2 * held), "validation": slice(n - 2 * held, n - held), "test": slice(n - held, n)}
+    cuts = split_cuts(len(episodes))
     return {name: Split(episodes[c], stamps[c], frames[c] if frames is not None else None) for name, c in cuts.items()}
 
 
@@ -199,8 +204,13 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     frames: list[np.ndarray] | None = None
     if backbone_dir is None:
         from odeplan.backbones.state import STD_FLOOR
+        from odeplan.data import EpisodeReader
 
-        backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor or STD_FLOOR)
+        n = len(EpisodeReader(data))
+        n = min(n, limit) if limit else n
+        fit_first = split_cuts(n)["train"].stop  # normalised with the training split's statistics only
+        backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor or STD_FLOOR, limit=limit,
+                                                       fit_first=fit_first)  # fmt: skip
     else:
         from odeplan.backbones.images import image_training_set
 

@@ -353,7 +353,11 @@ def train_world_model(
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
-        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise))
+        from odeplan.data import EpisodeReader
+
+        n = len(EpisodeReader(data))
+        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise),
+                                                           fit_first=max(1, n - max(1, n // 10)))  # fmt: skip
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
     held_out = max(1, len(episodes) // 10)

@@ -113,17 +113,21 @@ class StateBackbone:
 
 def state_episodes(
     path: str | Path, keys: tuple[str, ...] | None = None, std_floor: float = STD_FLOOR,
-    obs_noise: Mapping[str, float] | None = None,
+    obs_noise: Mapping[str, float] | None = None, limit: int | None = None, fit_first: int | None = None,
 ) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray], np.ndarray | None]:  # fmt: skip
     """The state backbone fitted on an episode file (std floored at ``std_floor``), its
     episodes as tokens (T, 1, C), their timestamps, and ``obs_noise`` (std per key, in its
-    units) as token noise (C,) (None without)."""
+    units) as token noise (C,) (None without). ``limit``: the file's first episodes only;
+    ``fit_first``: fit the normalisation on the first episodes only (a training split), so
+    held-out episodes are normalised with statistics that never saw them."""
     from odeplan.data import EpisodeReader
 
-    episodes = list(EpisodeReader(path).episodes())
+    episodes = list(EpisodeReader(path).episodes())[:limit]
     if not episodes:
         raise UsageError(f"{path} holds no episodes")
-    backbone = StateBackbone.fit([e.obs for e in episodes], keys or DEFAULT_KEYS, std_floor)
+    if fit_first is not None and not 1 <= fit_first <= len(episodes):
+        raise UsageError(f"fit_first must be in 1…{len(episodes)} (the episodes read), got {fit_first}")
+    backbone = StateBackbone.fit([e.obs for e in episodes[:fit_first]], keys or DEFAULT_KEYS, std_floor)
     tokens = [backbone.encode(e.obs).numpy() for e in episodes]
     noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
     return backbone, tokens, [e.timestamps for e in episodes], noise

@@ -109,3 +109,31 @@ def test_state_backbone_records_each_keys_width():
     assert StateBackbone.from_state_dict(older).groups() == {}
     with pytest.raises(ValueError, match="one width per key"):
         StateBackbone(("q", "g"), np.zeros(5), np.ones(5), sizes=(3, 3))
+
+
+def test_held_out_episodes_do_not_shape_the_normalisation(tmp_path):
+    """The bench normalises with the training split's statistics: test episodes far off
+    the training ones change neither the mean nor the std."""
+    from odeplan.backbones.state import state_episodes
+    from odeplan.bench_world import split_cuts
+    from odeplan.data import Episode
+    from odeplan.episode_writer import EpisodeWriter
+
+    path = tmp_path / "demo.hdf5"
+    writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": 20.0}, {"language_instruction": "x"})
+    for seed in range(10):
+        level = 100.0 if seed >= split_cuts(10)["train"].stop else float(seed)  # held-out episodes far away
+        q = np.full((6, 2), level) + np.arange(6)[:, None]
+        writer.add(Episode(obs={"q": q}, actions=np.zeros((6, 1)), rewards=np.zeros(6), dones=np.zeros(6),
+                           timestamps=np.arange(6) * 0.05, states=q, goal={"q": q[-1]}, seed=seed,
+                           success=True))  # fmt: skip
+    writer.close()
+    train = split_cuts(10)["train"]
+    fitted, tokens, _, _ = state_episodes(path, keys=("q",), fit_first=train.stop)
+    train_q = np.concatenate([np.full((6, 2), float(s)) + np.arange(6)[:, None] for s in range(train.stop)])
+    np.testing.assert_allclose(fitted.mean, train_q.mean(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(fitted.std, train_q.std(axis=0), rtol=1e-6)
+    assert len(tokens) == 10 and tokens[-1].mean() > 10  # the far test episodes still read, in those units
+    assert len(state_episodes(path, keys=("q",), limit=4)[1]) == 4
+    with pytest.raises(ValueError, match="fit_first"):
+        state_episodes(path, keys=("q",), limit=4, fit_first=5)
