@@ -48,6 +48,7 @@ import numpy as np
 
 from odeplan.evaluate import (
     backward_error,
+    drift_profile,
     interpolation_errors,
     latent_ranks,
     pixel_scores,
@@ -153,6 +154,7 @@ def score_world(world: ODEWorld, split: Split, backbone: Any, sparse: bool = Fal
     groups = backbone.groups() if hasattr(backbone, "groups") else None
     scores = prediction_errors(world, split.episodes, split.stamps, groups=groups)
     scores["dyn_recon_mse"] = reconstruction_error(world, split.episodes)
+    scores.update(drift_profile(world, split.episodes, split.stamps))
     scores.update(latent_ranks(world, split.episodes))
     scores.update(planned_ranks(world, split.episodes, split.stamps))
     if not world.stepwise:

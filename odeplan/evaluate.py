@@ -82,6 +82,60 @@ def prediction_errors(
     return {k: float(np.sum(v) if k.startswith("samples") else np.mean(v)) for k, v in out.items()}
 
 
+def drift_profile(
+    world: ODEWorld,
+    episodes: list[np.ndarray],
+    timestamps: list[np.ndarray],
+    horizons: tuple[int, ...] = (1, 4, 16, 64),
+    anchors_per_episode: int = 8,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Where a long open-loop prediction goes wrong, in latent space: at each horizon k
+    [frames], the error of the integrated latent against f_dyn of the recorded frame
+    (``latent_error_<k>``, per dimension; z has unit variance, so 2 is no relation at all)
+    and how far it has left f_dyn's LayerNorm sphere, |RMS(z) − 1| (``latent_norm_drift_<k>``:
+    every encoded latent has ≈ 0, the LayerNorm's eps aside); and how well v_θ fits ż on the recorded frames
+    (``field_fit``: ‖v − ż‖² / ‖ż‖², what L_v trains, held out). Frames inside episodes only."""
+    from odeplan.ptflow.loss import LossConfig, latent_velocity
+    from odeplan.ptflow.targets import sg_derivative
+
+    if world.stepwise:
+        return {}
+    rng = np.random.default_rng(seed)
+    acc: dict[str, list[float]] = {}
+    num, den = 0.0, 0.0
+    kmax = max(horizons)
+    model = world.model
+    for states, ts in zip(episodes, timestamps, strict=True):
+        t = states.shape[0]
+        if t - kmax < 2:
+            continue
+        frame_tau = float(np.median(np.diff(ts))) / world.horizon_s
+        anchors = rng.integers(1, t - kmax, anchors_per_episode)
+        s_0 = torch.from_numpy(states[anchors])
+        goal = torch.from_numpy(states[-1:]).expand(len(anchors), -1, -1)
+        z = world.latents(s_0, goal, torch.arange(kmax + 1, dtype=torch.float32) * frame_tau)
+        with torch.inference_mode():
+            for k in horizons:
+                truth = model.encode(torch.from_numpy(states[anchors + k]), s_0)
+                acc.setdefault(f"latent_error_{k}", []).append(float(((z[k] - truth) ** 2).mean()))
+                drift = (z[k].pow(2).mean(-1).sqrt() - 1).abs().mean()
+                acc.setdefault(f"latent_norm_drift_{k}", []).append(float(drift))
+        later = np.minimum(anchors + rng.integers(0, kmax + 1, len(anchors)), t - 1)
+        s_dot = torch.from_numpy((sg_derivative(states, later) / frame_tau).astype(np.float32))
+        z_t, z_dot = latent_velocity(model, torch.from_numpy(states[later]), s_dot, s_0, LossConfig())
+        with torch.inference_mode():
+            z_0, c = model.encode_start(s_0, goal)
+            tau = torch.from_numpy(((later - anchors) * frame_tau).astype(np.float32))
+            v = model.velocity(z_t.detach(), tau, z_0, c)
+            num += float(((v - z_dot.detach()) ** 2).sum())
+            den += float((z_dot.detach() ** 2).sum())
+    out = {k: float(np.mean(v)) for k, v in acc.items()}
+    if den > 0:
+        out["field_fit"] = num / den
+    return out
+
+
 def reconstruction_error(world: ODEWorld, episodes: list[np.ndarray], max_offset: int = 50, seed: int = 0) -> float:
     """‖g_dyn(f_dyn(s_t; s_0); s_0) − s_t‖² averaged over pairs drawn as in training: s_t at most
     ``max_offset`` frames after s_0 (held at the last frame)."""

@@ -137,3 +137,27 @@ def test_held_out_episodes_do_not_shape_the_normalisation(tmp_path):
     assert len(state_episodes(path, keys=("q",), limit=4)[1]) == 4
     with pytest.raises(ValueError, match="fit_first"):
         state_episodes(path, keys=("q",), limit=4, fit_first=5)
+
+
+def test_drift_profile_of_a_still_field_is_the_latent_change_and_it_explains_nothing_of_z_dot():
+    """v ≡ 0 keeps z at z_0: its latent error at k is how far the encoding moves in k frames,
+    it never leaves the LayerNorm sphere, and it explains none of ż (field_fit 1)."""
+    from odeplan.evaluate import drift_profile
+
+    episodes, stamps = ramp_episodes(n=3, t=90)
+    world = small_world()
+    torch.nn.init.zeros_(world.model.velocity.fc3.weight)
+    torch.nn.init.zeros_(world.model.velocity.fc3.bias)
+    out = drift_profile(world, episodes, stamps, horizons=(1, 16), anchors_per_episode=4)
+    assert out["latent_norm_drift_1"] < 1e-3 and out["latent_norm_drift_16"] < 1e-3  # the LayerNorm's eps only
+    assert out["field_fit"] == pytest.approx(1.0, rel=1e-6)
+    rng = np.random.default_rng(0)
+    expected = []
+    for states in episodes:
+        anchors = rng.integers(1, states.shape[0] - 16, 4)
+        with torch.inference_mode():
+            s_0 = torch.from_numpy(states[anchors])
+            move = world.model.encode(torch.from_numpy(states[anchors + 16]), s_0) - world.model.encode(s_0, s_0)
+        expected.append(float((move**2).mean()))
+        rng.integers(0, 17, 4)  # the draw of the frames the field is scored on
+    assert out["latent_error_16"] == pytest.approx(np.mean(expected), rel=1e-4) and out["latent_error_16"] > 1e-6
