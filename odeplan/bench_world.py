@@ -80,6 +80,8 @@ CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
     "odeworld_tau_units_lambda_v_0.01": ({}, {"velocity_units": "tau", "velocity_weight": 0.01}, {}),
     "odeworld_tau_units_lambda_v_0.1": ({}, {"velocity_units": "tau", "velocity_weight": 0.1}, {}),
     "odeworld_inside": ({}, {}, {"inside_share": 0.8}),
+    "odeworld_rollout": ({}, {"rollout_weight": 1.0}, {}),
+    "odeworld_rollout_8": ({}, {"rollout_weight": 1.0, "ahead": 8}, {}),
 }
 SPLITS = ("validation", "test")
 
@@ -125,6 +127,22 @@ def train_variant(
     if trainer.step < config.steps:
         trainer.run(progress=progress)
     return ODEWorld.load(folder / "checkpoint")
+
+
+def check_same_loss(run: Path, loss: LossConfig) -> None:
+    """Refuse a model folder trained with another loss than its variant's today (a default
+    changed since, say): its scores would stand under the wrong name."""
+    saved_file = run / "checkpoint" / "config.json"
+    if not saved_file.exists():
+        return
+    saved = json.loads(saved_file.read_text()).get("loss", {})
+    saved.setdefault("rollout_weight", 0.0)  # folders from before the term existed trained without it
+    differ = {k: (saved[k], v) for k, v in dataclasses.asdict(loss).items() if k in saved and saved[k] != v}
+    if differ:
+        raise UsageError(
+            f"{run} was trained with another loss than {run.name.rsplit('-s', 1)[0]!r} has now "
+            f"(saved, now: {differ}); move it away or give another --out"
+        )
 
 
 def training_summary(log: Path) -> dict[str, float]:
@@ -228,6 +246,8 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
         for name in names:
             run = folder / f"{name}-s{seed}"
             scored = run / "scores.json"
+            model_kw, loss_kw, train_kw = CHOICES[name] if name in CHOICES else (*VARIANTS.get(name, ({}, {})), {})
+            check_same_loss(run, LossConfig(**loss_kw))
             if scored.exists():
                 runs.setdefault(name, {})[seed] = json.loads(scored.read_text())
                 continue
@@ -236,7 +256,6 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
                 sub = Split([e[::3] for e in train.episodes], [ts[::3] for ts in train.stamps])
                 world = train_variant(run, {}, {}, size, backbone, sub, seed, lr, progress, inside_share)
             else:
-                model_kw, loss_kw, train_kw = CHOICES[name] if name in CHOICES else (*VARIANTS[name], {})
                 share = train_kw.get("inside_share", inside_share)
                 world = train_variant(run, model_kw, loss_kw, size, backbone, splits["train"], seed, lr, progress,
                                       share)  # fmt: skip
@@ -299,6 +318,9 @@ def targets(test: dict[str, Any]) -> list[dict[str, Any]]:
     if sparse:
         scores["linear interpolation"] = {"interp_mse": sparse.get("linear_interp_mse")}
         checks.append(_beats(scores, EVERY_THIRD, "linear interpolation", "interp_mse"))
+    for choice in (name for name in CHOICES if name in test):  # a training change against today's default
+        checks += [_beats(scores, choice, "odeworld", f"model_{k}") for k in (16, 64)]
+        checks += [_beats(scores, choice, "consistency_latent", f"model_{k}") for k in (16, 64)]
     if "backward_16" in base:
         scores["copy (backward)"] = {"backward_16": base["backward_copy_16"]}
         checks.append(_beats(scores, "odeworld", "copy (backward)", "backward_16"))

@@ -328,6 +328,7 @@ def train_world_model(
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float = STD_FLOOR,
     obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
+    rollout_weight: float = 0.0,
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
@@ -335,8 +336,10 @@ def train_world_model(
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
     floor of a state model's normalisation; ``obs_noise`` ((key, std) pairs in each key's
     units): noise on the state each training sample starts from (state models);
-    ``velocity_units``: 'frame' or 'tau', the units of L_v (``LossConfig``); ``device``: where
-    the networks train ('cpu', 'cuda', 'auto'); the held-out scores are computed on the CPU."""
+    ``velocity_units``: 'frame' or 'tau', the units of L_v, and ``rollout_weight`` λ_roll
+    (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
+    held-out scores are computed on the CPU. A state model's normalisation is fitted on the
+    training episodes only."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
     from odeplan.world import ODEWorld
 
@@ -366,7 +369,7 @@ def train_world_model(
     config = preset.train_config(steps, seed=seed, lr=lr, device=device)
     sampler = sampler_for(config, train_eps, train_ts, noise)
     loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
-                      velocity_units=velocity_units)  # fmt: skip
+                      velocity_units=velocity_units, rollout_weight=rollout_weight)  # fmt: skip
     trainer = Trainer(
         preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0]),
         loss,

@@ -201,6 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity-units", choices=("frame", "tau"), default="frame",
                    help="L_v compares the change of z per frame (frame, the paper's balance) or dz/dτ (tau: the "
                    "checkpoints shipped before it)")  # fmt: skip
+    p.add_argument(
+        "--rollout-weight",
+        type=float,
+        default=0.0,
+        help="λ_roll of the latent match after one RK4 step over 4 frames, beside L_v (0: PT-Flow alone)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     p.add_argument("--json", default=None)

@@ -53,7 +53,12 @@ class LossConfig:
     'tau' sent L_v 180–550 times the gradient of L_rec into f_dyn, and frame units cut the
     64-frame error from 0.083–0.094 to 0.034–0.041 and the reconstruction 15–30 times. On
     400 PickPlace episodes (one seed) they were 2.6 times better at 16 frames but 2.5 times
-    worse at 64 (see the README)."""
+    worse at 64 (see the README).
+
+    rollout_weight λ_roll (first-order only; 0, the paper's PT-Flow, by default): adds
+    ‖z_t + ∫ v_θ over ``ahead`` frames − sg(f_dyn(s_{t+ahead}; s_0))‖², one RK4 step with
+    gradients, so the field is also trained where its own integration takes z, a little
+    off the encoded frames (``rollout`` in the log)."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
@@ -64,6 +69,7 @@ class LossConfig:
     ahead: int = 4  # frames, for the consistency objectives (the discrete ones use 1)
     normalise_velocity: bool = False
     velocity_units: str = "frame"
+    rollout_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -74,6 +80,8 @@ class LossConfig:
             raise UsageError(f"jvp must be one of {list(JVP_MODES)}, got {self.jvp!r}")
         if self.velocity_units not in VELOCITY_UNITS:
             raise UsageError(f"velocity_units must be one of {list(VELOCITY_UNITS)}, got {self.velocity_units!r}")
+        if self.rollout_weight < 0 or (self.rollout_weight > 0 and self.objective != "first_order"):
+            raise UsageError(f"rollout_weight must be ≥ 0, and > 0 only with PT-Flow, got {self.rollout_weight}")
         if self.rec_weight < 0 or self.velocity_weight < 0 or self.fd_step <= 0:
             raise UsageError("loss weights must be ≥ 0 and fd_step > 0")
 
@@ -81,7 +89,7 @@ class LossConfig:
         """(frames, drawn): how far ahead the sampler must look (0: not at all), and whether
         each sample draws its own number of frames from 1…frames."""
         if self.objective == "first_order":
-            return 0, False
+            return (self.ahead if self.rollout_weight > 0 else 0), False
         if self.objective in STEP_OBJECTIVES:
             return 1, False
         return self.ahead, self.objective == "consistency"
@@ -133,7 +141,20 @@ def first_order_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple
         vel = vel / target.detach().pow(2).mean().clamp_min(1e-8)
     with torch.no_grad():
         ratio = float(z_dot.pow(2).mean() / z_t.var().clamp_min(1e-12))
-    return {"rec": rec, "velocity": vel}, {"zdot_over_zvar": ratio}
+    parts = {"rec": rec, "velocity": vel}
+    if config.rollout_weight > 0:
+        parts["rollout"] = _rollout_error(model, z_t, z_0, c, batch)
+    return parts, {"zdot_over_zvar": ratio}
+
+
+def _rollout_error(model: PTFlow, z_t: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor, batch: Sample) -> torch.Tensor:
+    """‖RK4 step of v from z_t to the frame ``ahead`` − sg(its encoding)‖²."""
+    if batch.s_ahead is None or batch.tau_ahead is None:
+        raise UsageError("rollout_weight > 0 needs samples drawn with ahead > 0")
+    model.check_tokens(batch.s_ahead, "s_ahead")
+    h = (batch.tau_ahead - batch.tau).view(-1, 1)
+    predicted = _rk4_batched(model.field(z_0, c), z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
+    return F.mse_loss(predicted, model.encode(batch.s_ahead, batch.s_0).detach())
 
 
 def matching_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[Parts, dict[str, float]]:
@@ -174,8 +195,11 @@ def objective_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[P
 
 
 def weighted(parts: Parts, config: LossConfig) -> torch.Tensor:
-    """λ_rec · rec + λ_v · velocity (the paper's consistency objective has no rec term)."""
+    """λ_rec · rec + λ_v · velocity (+ λ_roll · rollout); the paper's consistency objective
+    has no rec term."""
     loss = config.velocity_weight * parts["velocity"]
+    if "rollout" in parts:
+        loss = loss + config.rollout_weight * parts["rollout"]
     return loss + config.rec_weight * parts["rec"] if "rec" in parts else loss
 
 

@@ -178,5 +178,11 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     monkeypatch.setattr(bench_world, "train_variant", lambda *a, **k: pytest.fail("retrained a finished model"))
     assert main([*argv, "--json", str(tmp_path / "again.json")]) == 0
     assert json.loads((tmp_path / "again.json").read_text())["test"] == result["test"]
+    saved = tmp_path / "bw" / "odeworld-s1" / "checkpoint" / "config.json"
+    config = json.loads(saved.read_text())
+    config["loss"]["rollout_weight"] = 2.0  # trained under another default: not to be scored as today's
+    saved.write_text(json.dumps(config))
+    assert main([*argv, "--json", str(tmp_path / "stale.json")]) == 2
+    assert "another loss" in capsys.readouterr().err and not (tmp_path / "stale.json").exists()
     assert main(["bench", "world-model", "--backbone", str(tmp_path / "conv")]) == 2  # no --data
     assert main(["bench", "world-model", "--data", str(data), "--variants", "odeworld,bogus", "--quiet"]) == 2

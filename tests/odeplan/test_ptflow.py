@@ -281,3 +281,30 @@ def test_the_start_of_a_plan_encodes_state_and_goal_in_one_pass_unless_the_goal_
     other = Instructed(model.config)
     with torch.inference_mode():
         assert torch.equal(other.encode_start(s, goal)[1], torch.zeros(4, *other.encode(s, s).shape[1:]))
+
+
+def test_rollout_term_adds_the_integrated_latent_match_to_pt_flow():
+    """λ_roll > 0 keeps PT-Flow's two terms as they are and adds the latent error of one RK4
+    step over the look-ahead: the same quantity the latent-consistency variant trains."""
+    from odeplan.ptflow.loss import objective_loss, objective_parts
+
+    model = small_model()
+    batch = ahead_batch(model)
+    plain, _ = objective_parts(model, batch, LossConfig())
+    parts, _ = objective_parts(model, batch, LossConfig(rollout_weight=0.5))
+    latent, _ = objective_parts(model, batch, LossConfig(objective="consistency_latent"))
+    assert set(parts) == {"rec", "velocity", "rollout"} and set(plain) == {"rec", "velocity"}
+    for name in ("rec", "velocity"):
+        assert float(parts[name].detach()) == pytest.approx(float(plain[name].detach()), rel=1e-6)
+    assert float(parts["rollout"].detach()) == pytest.approx(float(latent["velocity"].detach()), rel=1e-5)
+    loss, terms = objective_loss(model, batch, LossConfig(rollout_weight=0.5))
+    assert float(loss.detach()) == pytest.approx(terms["rec"] + terms["velocity"] + 0.5 * terms["rollout"], rel=1e-5)
+    assert LossConfig(rollout_weight=0.5).frames_ahead() == (4, False) and LossConfig().frames_ahead() == (0, False)
+    loss.backward()
+    assert model.velocity.fc1.weight.grad.abs().sum() > 0
+    with pytest.raises(UsageError, match="rollout_weight"):
+        LossConfig(objective="consistency", rollout_weight=1.0)
+    with pytest.raises(UsageError, match="rollout_weight"):
+        LossConfig(rollout_weight=-1.0)
+    with pytest.raises(UsageError, match="ahead > 0"):
+        objective_parts(model, batch_for(model, 4), LossConfig(rollout_weight=1.0))
