@@ -58,7 +58,13 @@ class LossConfig:
     rollout_weight λ_roll (first-order only; 0, the paper's PT-Flow, by default): adds
     ‖z_t + ∫ v_θ over ``ahead`` frames − sg(f_dyn(s_{t+ahead}; s_0))‖², one RK4 step with
     gradients, so the field is also trained where its own integration takes z, a little
-    off the encoded frames (``rollout`` in the log)."""
+    off the encoded frames (``rollout`` in the log). L_v alone supervises v only at encoded
+    frames: on 400 PickPlace episodes it fits ż better than the latent-matching baseline
+    does (held-out ‖v − ż‖²/‖ż‖² 0.091 against 0.24, three seeds), yet its integrated latent
+    leaves f_dyn's LayerNorm sphere (|RMS(z) − 1| 0.22 at 64 frames, 0.015 for the baseline)
+    and the 64-frame error is 0.44–0.95 against 0.0116; with λ_roll = 1 it is 0.0101
+    (README, bench world-model).
+    Off by default until a closed-loop run has measured heads trained on such a model."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
