@@ -273,6 +273,7 @@ class Trainer:
             "loss",
             "rec",
             "velocity",
+            *(["rollout"] if self.loss_config.rollout_weight > 0 else []),
             "zdot_over_zvar",
             "grad_norm",
             "grad_rec_encoder",

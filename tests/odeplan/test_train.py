@@ -28,14 +28,14 @@ def synthetic_episodes(n: int = 6, t: int = 40, seed: int = 0):
     return episodes, stamps
 
 
-def make_trainer(tmp_path, steps=6, **train) -> Trainer:
+def make_trainer(tmp_path, steps=6, loss=None, **train) -> Trainer:
     episodes, stamps = synthetic_episodes()
     backbone = StateBackbone(("x",), np.zeros(4), np.ones(4))
     config = TrainConfig(**{"steps": steps, "batch_episodes": 4, "warmup": 2, "log_every": 1, "checkpoint_every": 1000,
                             **train})  # fmt: skip
     return Trainer(
         ModelConfig(tokens=(1, 4), latent_dim=16, heads=2, depth=1, velocity_hidden=32),
-        LossConfig(),
+        loss or LossConfig(),
         config,
         backbone,
         sampler_for(config, episodes, stamps),
@@ -133,6 +133,9 @@ def test_log_shows_how_the_two_terms_share_the_encoder_and_older_logs_keep_their
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert len(rows) == 4 and all(float(r["grad_rec_encoder"]) > 0 and float(r["grad_velocity_encoder"]) > 0
                                   for r in rows)  # fmt: skip
+    make_trainer(tmp_path / "rolled", steps=3, loss=LossConfig(rollout_weight=1.0)).run(progress=False)
+    rows = list(csv.DictReader((tmp_path / "rolled" / "log.csv").open()))
+    assert len(rows) == 3 and all(float(r["rollout"]) > 0 for r in rows)  # the third term is logged too
     older = tmp_path / "older"
     older.mkdir()
     (older / "log.csv").write_text("step,loss,rec,velocity\n")  # a log from before the gradient columns
