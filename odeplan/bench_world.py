@@ -224,13 +224,9 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     frames: list[np.ndarray] | None = None
     if backbone_dir is None:
         from odeplan.backbones.state import STD_FLOOR
-        from odeplan.data import EpisodeReader
 
-        n = len(EpisodeReader(data))
-        n = min(n, limit) if limit else n
-        fit_first = split_cuts(n)["train"].stop  # normalised with the training split's statistics only
         backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor or STD_FLOOR, limit=limit,
-                                                       fit_first=fit_first)  # fmt: skip
+                                                       fit_first=lambda n: split_cuts(n)["train"].stop)  # fmt: skip
     else:
         from odeplan.backbones.images import image_training_set
 

@@ -323,6 +323,11 @@ def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
     return json.loads(json.dumps(rng.bit_generator.state, default=int))
 
 
+def held_out_count(n: int) -> int:
+    """The last tenth of a file's n episodes (at least one), held out by ``odeplan train``."""
+    return max(1, n // 10)
+
+
 def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
@@ -357,14 +362,11 @@ def train_world_model(
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
-        from odeplan.data import EpisodeReader
-
-        n = len(EpisodeReader(data))
-        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise),
-                                                           fit_first=max(1, n - max(1, n // 10)))  # fmt: skip
+        fit = lambda n: max(1, n - held_out_count(n))  # noqa: E731 (the training episodes of n)
+        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise), fit_first=fit)
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
-    held_out = max(1, len(episodes) // 10)
+    held_out = held_out_count(len(episodes))
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
     config = preset.train_config(steps, seed=seed, lr=lr, device=device)

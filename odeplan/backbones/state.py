@@ -10,7 +10,7 @@ input of many standard deviations that the model never saw.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -113,21 +113,24 @@ class StateBackbone:
 
 def state_episodes(
     path: str | Path, keys: tuple[str, ...] | None = None, std_floor: float = STD_FLOOR,
-    obs_noise: Mapping[str, float] | None = None, limit: int | None = None, fit_first: int | None = None,
+    obs_noise: Mapping[str, float] | None = None, limit: int | None = None,
+    fit_first: Callable[[int], int] | None = None,
 ) -> tuple[StateBackbone, list[np.ndarray], list[np.ndarray], np.ndarray | None]:  # fmt: skip
     """The state backbone fitted on an episode file (std floored at ``std_floor``), its
     episodes as tokens (T, 1, C), their timestamps, and ``obs_noise`` (std per key, in its
     units) as token noise (C,) (None without). ``limit``: the file's first episodes only;
-    ``fit_first``: fit the normalisation on the first episodes only (a training split), so
-    held-out episodes are normalised with statistics that never saw them."""
+    ``fit_first``: how many of the n episodes read the normalisation is fitted on (the
+    first ones, a training split), so held-out episodes are normalised with statistics
+    that never saw them."""
     from odeplan.data import EpisodeReader
 
     episodes = list(EpisodeReader(path).episodes())[:limit]
     if not episodes:
         raise UsageError(f"{path} holds no episodes")
-    if fit_first is not None and not 1 <= fit_first <= len(episodes):
-        raise UsageError(f"fit_first must be in 1…{len(episodes)} (the episodes read), got {fit_first}")
-    backbone = StateBackbone.fit([e.obs for e in episodes[:fit_first]], keys or DEFAULT_KEYS, std_floor)
+    fitted = fit_first(len(episodes)) if fit_first is not None else len(episodes)
+    if not 1 <= fitted <= len(episodes):
+        raise UsageError(f"fit_first must give 1…{len(episodes)} (the episodes read), got {fitted}")
+    backbone = StateBackbone.fit([e.obs for e in episodes[:fitted]], keys or DEFAULT_KEYS, std_floor)
     tokens = [backbone.encode(e.obs).numpy() for e in episodes]
     noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
     return backbone, tokens, [e.timestamps for e in episodes], noise

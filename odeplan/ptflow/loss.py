@@ -153,13 +153,22 @@ def first_order_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple
     return parts, {"zdot_over_zvar": ratio}
 
 
+def integrated_ahead(
+    model: PTFlow, z_t: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor, batch: Sample
+) -> torch.Tensor:
+    """z_t carried by v to the sample's look-ahead frame: one RK4 step over the interval,
+    with gradients (the consistency baselines and the rollout term)."""
+    assert batch.tau_ahead is not None
+    h = (batch.tau_ahead - batch.tau).view(-1, 1)
+    return _rk4_batched(model.field(z_0, c), z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
+
+
 def _rollout_error(model: PTFlow, z_t: torch.Tensor, z_0: torch.Tensor, c: torch.Tensor, batch: Sample) -> torch.Tensor:
     """‖RK4 step of v from z_t to the frame ``ahead`` − sg(its encoding)‖²."""
     if batch.s_ahead is None or batch.tau_ahead is None:
         raise UsageError("rollout_weight > 0 needs samples drawn with ahead > 0")
     model.check_tokens(batch.s_ahead, "s_ahead")
-    h = (batch.tau_ahead - batch.tau).view(-1, 1)
-    predicted = _rk4_batched(model.field(z_0, c), z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
+    predicted = integrated_ahead(model, z_t, z_0, c, batch)
     return F.mse_loss(predicted, model.encode(batch.s_ahead, batch.s_0).detach())
 
 
@@ -175,10 +184,8 @@ def matching_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[Pa
     c = model.encode_goal(batch.goal, batch.s_0)
     if config.objective in STEP_OBJECTIVES:
         predicted = next_latent(model, z_t, z_0, c, config.objective)
-    else:  # one RK4 step over the interval, with gradients
-        h = (batch.tau_ahead - batch.tau).view(-1, 1)
-        field = model.field(z_0, c)
-        predicted = _rk4_batched(field, z_t.flatten(1), batch.tau, h, TABLEAUS["rk4"]).view_as(z_t)
+    else:
+        predicted = integrated_ahead(model, z_t, z_0, c, batch)
     rec = F.mse_loss(model.decode(z_t, batch.s_0), batch.s_t)
     if config.objective == "consistency":
         dynamics = F.mse_loss(model.decode(predicted, batch.s_0), batch.s_ahead)

@@ -129,14 +129,14 @@ def test_held_out_episodes_do_not_shape_the_normalisation(tmp_path):
                            success=True))  # fmt: skip
     writer.close()
     train = split_cuts(10)["train"]
-    fitted, tokens, _, _ = state_episodes(path, keys=("q",), fit_first=train.stop)
+    fitted, tokens, _, _ = state_episodes(path, keys=("q",), fit_first=lambda n: split_cuts(n)["train"].stop)
     train_q = np.concatenate([np.full((6, 2), float(s)) + np.arange(6)[:, None] for s in range(train.stop)])
     np.testing.assert_allclose(fitted.mean, train_q.mean(axis=0), rtol=1e-6)
     np.testing.assert_allclose(fitted.std, train_q.std(axis=0), rtol=1e-6)
     assert len(tokens) == 10 and tokens[-1].mean() > 10  # the far test episodes still read, in those units
     assert len(state_episodes(path, keys=("q",), limit=4)[1]) == 4
     with pytest.raises(ValueError, match="fit_first"):
-        state_episodes(path, keys=("q",), limit=4, fit_first=5)
+        state_episodes(path, keys=("q",), limit=4, fit_first=lambda n: n + 1)
 
 
 def test_drift_profile_of_a_still_field_is_the_latent_change_and_it_explains_nothing_of_z_dot():
