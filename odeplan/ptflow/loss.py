@@ -64,7 +64,9 @@ class LossConfig:
     leaves f_dyn's LayerNorm sphere (|RMS(z) − 1| 0.22 at 64 frames, 0.015 for the baseline)
     and the 64-frame error is 0.44–0.95 against 0.0116; with λ_roll = 1 it is 0.0101
     (README, bench world-model).
-    Off by default until a closed-loop run has measured heads trained on such a model."""
+    Off by default: in closed loop on Push (600 episodes, three sequential heads per world
+    model, choice seeds, seven disturbance families) heads on a λ_roll = 1 model scored
+    294–302 of 350 against 306–309 on the plain one (README)."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
