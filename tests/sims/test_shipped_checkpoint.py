@@ -72,13 +72,36 @@ def test_shipped_push_planner_survives_sensor_noise():
 
 @pytest.mark.slow
 def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
-    """Gymnasium's Pusher-v5 from the shipped checkpoint (over 50 seeds the planner got 0.86,
-    behaviour cloning 0.60; on these 8 seeds, 7 ms charged per plan, 6 of 8)."""
+    """Gymnasium's Pusher-v5 from the shipped checkpoint (over the 50 choice seeds the planner got
+    0.84, on the report seeds 0.86; on these 8 seeds, 7 ms charged per plan, 7 of 8)."""
     result = run("gym:Pusher-v5", "planner", episodes=8, seed=1000, mode="sequential", progress=False,
                  charged_latency_s=PUSHER)  # fmt: skip
     assert result["checkpoint"].endswith("pusher-state") and result["return_mean"] < 0
     assert result["success_rate"] >= 0.75, [e["success"] for e in result["episodes_detail"]]
     _clean(result)
+
+
+@pytest.mark.slow
+def test_shipped_pusher_planner_follows_a_moved_goal():
+    """Gymnasium's Pusher keeps its goal fixed, so a checkpoint trained on its demonstrations alone
+    never saw another: with the goal moved 6 cm at 1.5 s it got 0.00 over 50 seeds (0 of these
+    8). The shipped one also learnt from demonstrations with the goal moved (choice seeds 0.54,
+    report seeds 0.48; 4 of these 8)."""
+    import dataclasses
+
+    from sims.core.disturbances import GoalMoved
+    from sims.core.drivers import make_driver, shipped_checkpoint
+    from sims.core.loop import run_episode
+    from sims.registry import make_env
+
+    env = make_env("gym:Pusher-v5", image_size=0)
+    driver, _ = make_driver("planner", env, shipped_checkpoint("pusher"), "sequential")
+    driver.planner.config = dataclasses.replace(driver.planner.config, charged_latency_s=PUSHER)
+    results = [run_episode(env, driver, seed, disturbance=GoalMoved()) for seed in range(1000, 1008)]
+    env.close()
+    assert all(any("goal moved" in e for e in r.events) for r in results)
+    assert sum(r.success for r in results) >= 3, [r.success for r in results]
+    assert all(r.limit_violations == 0 and r.faults == 0 and not r.diverged for r in results)
 
 
 @pytest.mark.slow
