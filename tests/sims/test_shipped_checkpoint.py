@@ -21,6 +21,20 @@ from sims.runs import run
 PANDA, PUSHER = 0.004, 0.007  # [s] compute time charged per plan: the quiet-machine medians
 
 
+def _shipped_planner_disturbed(task, name, mode, latency_s, disturbance):
+    """Episodes on choice seeds 1000-1007 of the shipped ``name`` planner under ``disturbance``."""
+    from sims.core.drivers import make_driver, shipped_checkpoint
+    from sims.core.loop import run_episode
+    from sims.registry import make_env
+
+    env = make_env(task, image_size=0)
+    try:
+        driver, _ = make_driver("planner", env, shipped_checkpoint(name), mode, charged_latency_s=latency_s)
+        return [run_episode(env, driver, seed, disturbance=disturbance) for seed in range(1000, 1008)]
+    finally:
+        env.close()
+
+
 def _clean(result):
     assert result["limit_violations"] == 0 and result["faults"] == 0
     assert result["missed_deadlines"] == 0
@@ -54,18 +68,9 @@ def test_shipped_push_planner_succeeds_without_limit_violations_or_late_plans(mo
 def test_shipped_push_planner_survives_sensor_noise():
     """The robust Push checkpoint under the ``noise`` defaults (5 mrad on the joints, 3 mm on the
     hand and the block): over 50 choice seeds 0.96, the checkpoint before it 0.00."""
-    import dataclasses
-
     from sims.core.disturbances import SensorNoise
-    from sims.core.drivers import make_driver, shipped_checkpoint
-    from sims.core.loop import run_episode
-    from sims.panda.loop_env import PandaLoop
 
-    env = PandaLoop("push")
-    driver, _ = make_driver("planner", env, shipped_checkpoint("push"), "velocity")
-    driver.planner.config = dataclasses.replace(driver.planner.config, charged_latency_s=PANDA)
-    results = [run_episode(env, driver, seed, disturbance=SensorNoise()) for seed in range(1000, 1008)]
-    env.close()
+    results = _shipped_planner_disturbed("push", "push", "velocity", PANDA, SensorNoise())
     assert sum(r.success for r in results) >= 6, [r.success for r in results]
     assert all(r.limit_violations == 0 and r.faults == 0 and not r.diverged for r in results)
 
@@ -87,18 +92,9 @@ def test_shipped_pusher_planner_follows_a_moved_goal():
     never saw another: with the goal moved 6 cm at 1.5 s it got 0.00 over 50 seeds (0 of these
     8). The shipped one also learnt from demonstrations with the goal moved (choice seeds 0.54,
     report seeds 0.48; 4 of these 8)."""
-    import dataclasses
-
     from sims.core.disturbances import GoalMoved
-    from sims.core.drivers import make_driver, shipped_checkpoint
-    from sims.core.loop import run_episode
-    from sims.registry import make_env
 
-    env = make_env("gym:Pusher-v5", image_size=0)
-    driver, _ = make_driver("planner", env, shipped_checkpoint("pusher"), "sequential")
-    driver.planner.config = dataclasses.replace(driver.planner.config, charged_latency_s=PUSHER)
-    results = [run_episode(env, driver, seed, disturbance=GoalMoved()) for seed in range(1000, 1008)]
-    env.close()
+    results = _shipped_planner_disturbed("gym:Pusher-v5", "pusher", "sequential", PUSHER, GoalMoved())
     assert all(any("goal moved" in e for e in r.events) for r in results)
     assert sum(r.success for r in results) >= 3, [r.success for r in results]
     assert all(r.limit_violations == 0 and r.faults == 0 and not r.diverged for r in results)
