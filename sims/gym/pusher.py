@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from controllers import Arm, QPTracker, TrackerConfig, TrackingTarget
-from sims.core.goal import Goal
+from sims.core.goal import Goal, GoalMemo
 from sims.core.tracked_step import TrackedStep, TrackingStats
 from sims.exceptions import InvalidActionError, SimConfigError
 from sims.gym.pusher_expert import PusherExpert
@@ -95,6 +95,7 @@ class PusherEnv:
         self.tracked = TrackedStep(self.tracker)
         self.max_steps = EPISODE_FRAMES
         self.expert = PusherExpert(self.model, self.arm)
+        self._goals = GoalMemo(self._expert_goal)  # a seed played again keeps its goal
         self._obs = self.observe()
 
     @property
@@ -102,8 +103,8 @@ class PusherEnv:
         return self.frames * FRAME_STEPS * self.dt
 
     def reset(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start episode ``seed``; first plays the scripted expert from it to find the goal."""
-        self.goal = self._expert_goal(seed)
+        """Start episode ``seed``; the first time, plays the scripted expert from it to find the goal."""
+        self.goal = self._goals(seed)
         return self._start(seed), {"seed": seed}
 
     def _start(self, seed: int) -> dict[str, np.ndarray]:

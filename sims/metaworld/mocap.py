@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from sims.core.goal import Goal
+from sims.core.goal import Goal, GoalMemo
 from sims.core.render import Renderer
 from sims.core.tracked_step import TrackingStats
 from sims.exceptions import InvalidActionError, MissingDependencyError, UnknownTaskError
@@ -98,6 +98,7 @@ class MetaWorldEnv:
         self.frame_rate = 1.0 / self.dt
         self.instruction = f"{self.name.removesuffix('-v3').replace('-', ' ')} (Meta-World)"
         self.goal: Goal | None = None
+        self._goals = GoalMemo(self._expert_goal)  # a seed played again keeps its goal
         self.steps = 0
         self._raw = np.zeros(39)
 
@@ -126,9 +127,9 @@ class MetaWorldEnv:
         return self._raw
 
     def reset(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start episode ``seed``; first runs the scripted expert from it to find the goal."""
+        """Start episode ``seed``; the first time, runs the scripted expert from it to find the goal."""
         with self._quiet():
-            self.goal = self._expert_goal(seed)
+            self.goal = self._goals(seed)
             self._reset_raw(seed)
         return self.observe(), {"seed": seed}
 

@@ -40,6 +40,20 @@ def test_seeds_reproduce_the_scene_and_differ_between_them(push):
     assert a["joint_states"].shape == (7,) and a["gripper_states"].shape == (2,) and a["ee_pos"].shape == (3,)
 
 
+def test_a_seed_played_again_keeps_the_goal_its_expert_finds(push):
+    push.reset(6)
+    kept = push.goal.observation()
+    push.reset(7)
+    again, _ = push.reset(6)
+    fresh = push._expert_goal(6).observation()  # the expert played from scratch
+    for key in kept:
+        np.testing.assert_array_equal(push.goal.observation()[key], kept[key])
+        np.testing.assert_array_equal(fresh[key], kept[key])
+    restart, _ = push.reset(6)
+    for key in again:
+        np.testing.assert_array_equal(restart[key], again[key])
+
+
 def test_expert_targets_round_trip_to_its_actions_and_solve_the_task(push):
     obs, _ = push.reset(5)
     target = push.expert_target()

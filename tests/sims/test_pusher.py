@@ -81,6 +81,32 @@ def test_the_scripted_expert_pushes_the_object_to_the_goal(pusher):
         assert np.linalg.norm(goal[:2] - goal[3:5]) < 0.05
 
 
+def test_a_seed_played_again_keeps_the_goal_its_expert_finds_and_the_same_start(pusher):
+    """Benchmarks play each seed once per disturbance family: the expert is played once per seed."""
+    found = []
+    find = pusher._goals.find
+    pusher._goals.find = lambda seed: found.append(seed) or find(seed)
+    try:
+        first, _ = pusher.reset(9)
+        kept = pusher.goal.observation()
+        pusher.move_goal(np.array([0.05, -0.03]))  # a goal moved mid-episode leaves the kept one
+        for _ in range(5):
+            pusher.step(pusher.expert_target() + 0.05)
+        pusher.reset(11)
+        again, _ = pusher.reset(9)
+        assert found == [9, 11]
+        fresh = pusher._expert_goal(9).observation()  # the expert played from scratch
+        for key in kept:
+            np.testing.assert_array_equal(pusher.goal.observation()[key], kept[key])
+            np.testing.assert_array_equal(fresh[key], kept[key])
+        pusher.reset(9)
+        for key in first:
+            np.testing.assert_array_equal(again[key], first[key])
+            np.testing.assert_array_equal(pusher.observe()[key], first[key])
+    finally:
+        pusher._goals.find = find
+
+
 @pytest.mark.slow
 def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
     from sims.core.drivers import ExpertDriver
