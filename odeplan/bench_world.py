@@ -225,7 +225,8 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     if backbone_dir is None:
         from odeplan.backbones.state import STD_FLOOR
 
-        backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor or STD_FLOOR, limit=limit,
+        std_floor = std_floor or STD_FLOOR  # recorded in the summary: the floor these scores used
+        backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor, limit=limit,
                                                        fit_first=lambda n: split_cuts(n)["train"].stop)  # fmt: skip
     else:
         from odeplan.backbones.images import image_training_set

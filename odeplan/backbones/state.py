@@ -19,7 +19,8 @@ import torch
 from odeplan.exceptions import UsageError
 
 DEFAULT_KEYS = ("joint_states", "gripper_states", "ee_pos", "object_state")
-STD_FLOOR = 1e-3  # [m or rad]: the default floor of the fitted std
+STD_FLOOR = 0.01  # [m or rad]: the default floor of the fitted std (every shipped state model uses it;
+# at 1 mm a Push block's height, the closed fingers and Pusher's fixed goal sat on the floor)
 
 
 class StateBackbone:

@@ -125,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
     p.add_argument("--train-seeds", type=int_list, default=(0, 1, 2), help="world-model: training seeds (0,1,2)")
     p.add_argument("--variants", default=None, help="world-model: comma-separated variants (default: all)")
-    p.add_argument("--std-floor", type=positive_float, default=None, help="world-model: state std floor (1e-3)")
+    p.add_argument("--std-floor", type=positive_float, default=None, help="world-model: state std floor (0.01)")
     p.add_argument("--limit", type=positive_int, default=None, help="world-model: use the file's first N episodes")
     p.add_argument("--inside-share", type=float, default=0.0,
                    help="world-model: share of training targets placed inside their episode (0)")  # fmt: skip
@@ -184,8 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--std-floor",
         type=positive_float,
-        default=1e-3,
-        help="state: floor of the normalisation's std per dimension, in its units [m or rad]",
+        default=0.01,
+        help="state: floor of the normalisation's std per dimension, in its units [m or rad] (0.01)",
     )
     p.add_argument(
         "--obs-noise",

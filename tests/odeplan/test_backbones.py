@@ -23,13 +23,13 @@ def test_state_backbone_round_trip_and_errors():
 
 
 def test_the_std_floor_keeps_a_nearly_constant_dimension_from_amplifying_noise():
-    """A block's height that never moves in the demonstrations: with the floor at 1 cm, 3 mm of
-    noise on it is 0.3 in token units, not the 3 it is at the old 1 mm floor."""
+    """A block's height that never moves in the demonstrations: with the floor at 1 cm (the
+    default), 3 mm of noise on it is 0.3 in token units, not the 3 it is at a 1 mm floor."""
     rng = np.random.default_rng(0)
     block = np.c_[rng.normal(0.0, 0.1, 200), np.full(200, 0.02)]  # x moves, the height does not
     obs = {"ee_pos": rng.normal(0.0, 0.1, (200, 3)), "object_state": block}
-    tight = StateBackbone.fit([obs], ("ee_pos", "object_state"))
-    floored = StateBackbone.fit([obs], ("ee_pos", "object_state"), std_floor=0.01)
+    tight = StateBackbone.fit([obs], ("ee_pos", "object_state"), std_floor=1e-3)
+    floored = StateBackbone.fit([obs], ("ee_pos", "object_state"))
     assert tight.std[-1] == pytest.approx(1e-3) and floored.std[-1] == pytest.approx(0.01)
     np.testing.assert_allclose(floored.std[:4], tight.std[:4])  # dimensions that move are unchanged
     sigma = floored.token_noise(obs, {"object_state": 0.003})

@@ -115,9 +115,9 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     collect("reach", 4, data, image_size=16, progress=False)
     run = tmp_path / "state"
     assert main(["train", "--data", str(data), "--out", str(run), "--size", "ci", "--steps", "20", "--quiet",
-                 "--std-floor", "0.01", "--obs-noise", "joint_states=0.005,object_state=0.003"]) == 0  # fmt: skip
+                 "--obs-noise", "joint_states=0.005,object_state=0.003"]) == 0  # fmt: skip
     config = json.loads((run / "checkpoint" / "config.json").read_text())
-    assert min(config["backbone"]["std"]) >= 0.01 - 1e-9
+    assert min(config["backbone"]["std"]) >= 0.01 - 1e-9  # the default floor, 1 cm (or rad)
     assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "10",
                  "--out", str(tmp_path / "p_state")]) == 0  # fmt: skip
     assert (tmp_path / "p_state" / "states.png").stat().st_size > 1000
@@ -162,6 +162,7 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     assert main([*argv, "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["obs"] == "pixels (conv)" and result["lr"] == 1e-3 and result["seeds"] == [0, 1]
+    assert result["std_floor"] is None  # frames are not normalised by a state std
     assert result["episodes"] == {"train": 2, "validation": 1, "test": 1}
     for name in bench_world.VARIANTS:
         scores = result["test"][name]

@@ -39,7 +39,8 @@ def test_rollout_term_keeps_pickplace_predictions_ahead_of_copying_the_goal_at_6
     data = tmp_path / "pickplace.hdf5"
     collect("pickplace", 40, data, image_size=0, progress=False)
     result = bench_world_model(data, size="ci", out=tmp_path / "bw", seeds=(0,), progress=False, lr=1e-3,
-                               std_floor=0.01, variants=["odeworld", "odeworld_rollout"])  # fmt: skip
+                               variants=["odeworld", "odeworld_rollout"])  # fmt: skip
+    assert result["std_floor"] == 0.01  # the default floor, recorded
     test = result["test"]
     rollout, plain = test["odeworld_rollout"], test["odeworld"]
     assert rollout["model_64"]["mean"] < 0.5 * plain["goal_64"]["mean"], (rollout["model_64"], plain["goal_64"])
