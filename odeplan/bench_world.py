@@ -201,9 +201,11 @@ def target_shares(episodes: list[np.ndarray], stamps: list[np.ndarray], backbone
 
 
 def spread(values: Sequence[float]) -> dict[str, Any]:
-    """mean, std (over seeds, ddof 0), min, max and the values themselves."""
+    """mean, std (over seeds, ddof 0), min, max and the values themselves; a seed whose
+    prediction diverged (inf) makes the mean and std inf."""
     v = np.asarray(values, dtype=np.float64)
-    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+    std = float(v.std()) if np.isfinite(v).all() else float("inf")
+    return {"mean": float(v.mean()), "std": std, "min": float(v.min()), "max": float(v.max()),
             "values": v.tolist()}  # fmt: skip
 
 

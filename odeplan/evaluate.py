@@ -27,9 +27,12 @@ BASELINES = ("copy", "linear", "goal")
 
 
 def _sq_error(guess: np.ndarray, truth: np.ndarray, dims: slice | None = None) -> list[float]:
-    """Per-sample mean squared error over tokens and features (a slice of the features)."""
+    """Per-sample mean squared error over tokens and features (a slice of the features); a
+    prediction that diverged (overflowed to inf or NaN) has an infinite error, so a mean over
+    it is inf rather than a NaN that every comparison silently fails."""
     diff = (guess - truth) ** 2
-    return (diff if dims is None else diff[..., dims]).mean(axis=(1, 2)).tolist()
+    err = (diff if dims is None else diff[..., dims]).mean(axis=(1, 2))
+    return np.where(np.isfinite(err), err, np.inf).tolist()
 
 
 def prediction_errors(

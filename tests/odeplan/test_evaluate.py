@@ -161,3 +161,27 @@ def test_drift_profile_of_a_still_field_is_the_latent_change_and_it_explains_not
         expected.append(float((move**2).mean()))
         rng.integers(0, 17, 4)  # the draw of the frames the field is scored on
     assert out["latent_error_16"] == pytest.approx(np.mean(expected), rel=1e-4) and out["latent_error_16"] > 1e-6
+
+
+def test_a_prediction_that_diverges_scores_inf_and_loses_every_comparison(monkeypatch):
+    """The paper's discrete baseline overflowed 64 frames ahead on one PickPlace seed: its
+    error was NaN, and NaN compares False both ways. It scores inf, as does the seeds' mean."""
+    from odeplan import bench_world
+
+    episodes, stamps = ramp_episodes()
+    world = small_world()
+    real = world.predict
+
+    def overflowing(s_0, goal, taus):
+        pred = real(s_0, goal, taus).clone()
+        pred[taus > 0.5] = float("nan")  # past 25 frames the rollout has overflowed
+        return pred
+
+    monkeypatch.setattr(world, "predict", overflowing)
+    errors = prediction_errors(world, episodes, stamps, horizons=(16, 64))
+    assert np.isfinite(errors["model_16"]) and errors["model_64"] == np.inf
+    assert np.isfinite(errors["copy_64"])  # the baselines are untouched
+    seeds = bench_world.spread([0.7, errors["model_64"], 0.9])
+    assert seeds["mean"] == np.inf and seeds["std"] == np.inf and seeds["min"] == 0.7
+    scores = {"odeworld": {"model_64": bench_world.spread([0.5, 0.6])}, "discrete": {"model_64": seeds}}
+    assert bench_world._beats(scores, "odeworld", "discrete", "model_64")["passed"] is True
