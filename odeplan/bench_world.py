@@ -266,7 +266,7 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     summary: dict[str, Any] = {
         "size": size, "obs": obs, "lr": lr, "seeds": list(seeds), "data": str(data),
         "episodes": {k: len(v.episodes) for k, v in splits.items()},
-        "std_floor": float(std_floor or 0.0) or None, "inside_share": inside_share,
+        "std_floor": std_floor, "inside_share": inside_share,
     }  # fmt: skip
     for split in SPLITS:
         summary[split] = {}

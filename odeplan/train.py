@@ -332,7 +332,7 @@ def train_world_model(
     data: str | Path, out: str | Path, size: str = "default", steps: int | None = None, lr: float = 1e-4,
     seed: int = 0, obs: str = "state", backbone_dir: str | Path | None = None, jvp: str = "autograd",
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
-    state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float = STD_FLOOR,
+    state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float | None = None,
     obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
     rollout_weight: float = 0.0,
 ) -> dict[str, float] | None:  # fmt: skip
@@ -340,8 +340,9 @@ def train_world_model(
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
     ``state_keys``: the keys a state model reads (any file's own: robomimic, LIBERO);
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
-    floor of a state model's normalisation; ``obs_noise`` ((key, std) pairs in each key's
-    units): noise on the state each training sample starts from (state models);
+    floor of a state model's normalisation (``STD_FLOOR`` unless given); ``obs_noise``
+    ((key, std) pairs in each key's units): noise on the state each training sample starts
+    from (state models);
     ``velocity_units``: 'frame' or 'tau', the units of L_v, and ``rollout_weight`` λ_roll
     (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
     held-out scores are computed on the CPU. A state model's normalisation is fitted on the
@@ -363,7 +364,8 @@ def train_world_model(
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
         fit = lambda n: max(1, n - held_out_count(n))  # noqa: E731 (the training episodes of n)
-        backbone, episodes, stamps, noise = state_episodes(data, state_keys, std_floor, dict(obs_noise), fit_first=fit)
+        floor = std_floor or STD_FLOOR
+        backbone, episodes, stamps, noise = state_episodes(data, state_keys, floor, dict(obs_noise), fit_first=fit)
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")
     held_out = held_out_count(len(episodes))

@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--std-floor",
         type=positive_float,
-        default=0.01,
+        default=None,
         help="state: floor of the normalisation's std per dimension, in its units [m or rad] (0.01)",
     )
     p.add_argument(
