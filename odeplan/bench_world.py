@@ -227,7 +227,8 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
     if backbone_dir is None:
         from odeplan.backbones.state import STD_FLOOR
 
-        std_floor = std_floor or STD_FLOOR  # recorded in the summary: the floor these scores used
+        # recorded in the summary: the floor these scores used
+        std_floor = STD_FLOOR if std_floor is None else std_floor
         backbone, episodes, stamps, _ = state_episodes(data, std_floor=std_floor, limit=limit,
                                                        fit_first=lambda n: split_cuts(n)["train"].stop)  # fmt: skip
     else:

@@ -364,7 +364,7 @@ def train_world_model(
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
     elif obs == "state":
         fit = lambda n: max(1, n - held_out_count(n))  # noqa: E731 (the training episodes of n)
-        floor = std_floor or STD_FLOOR
+        floor = STD_FLOOR if std_floor is None else std_floor  # an explicit 0 meets the backbone's check
         backbone, episodes, stamps, noise = state_episodes(data, state_keys, floor, dict(obs_noise), fit_first=fit)
     else:
         raise UsageError(f"obs must be 'state' or 'pixels', got {obs!r}")

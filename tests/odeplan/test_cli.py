@@ -7,6 +7,8 @@ import json
 import pytest
 
 from odeplan.cli import main
+from odeplan.exceptions import UsageError
+from odeplan.train import train_world_model
 
 
 def test_collect_then_bench_experts_writes_json(tmp_path, capsys):
@@ -129,6 +131,8 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     assert main([*argv, "--latent-anchors", "0,100000"]) == 2  # a frame the episode does not have
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--obs-noise", "wrist_force=1",
                  "--quiet"]) == 2  # fmt: skip
+    with pytest.raises(UsageError, match="std_floor"):  # not quietly replaced by the default
+        train_world_model(data, tmp_path / "z", std_floor=0.0, progress=False)
     train_backbone(data, tmp_path / "conv", ConvConfig(image_size=16, channels=8, width=16), steps=5, progress=False)
     run = tmp_path / "pixels"
     argv = ["train", "--data", str(data), "--out", str(run), "--obs", "pixels", "--backbone", str(tmp_path / "conv")]
