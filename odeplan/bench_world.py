@@ -82,6 +82,8 @@ CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
     "odeworld_inside": ({}, {}, {"inside_share": 0.8}),
     "odeworld_rollout": ({}, {"rollout_weight": 1.0}, {}),
     "odeworld_rollout_8": ({}, {"rollout_weight": 1.0, "ahead": 8}, {}),
+    # the decoupling ablation again with the rollout term on both sides
+    "no_decoupling_rollout": ({"decoupled": False}, {"rollout_weight": 1.0}, {}),
 }
 SPLITS = ("validation", "test")
 
@@ -213,10 +215,13 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
                       seeds: Sequence[int] = (0, 1, 2), progress: bool = True, lr: float = 1e-4,
                       backbone_dir: str | Path | None = None, std_floor: float | None = None,
                       limit: int | None = None, variants: Sequence[str] | None = None,
-                      inside_share: float = 0.0) -> dict[str, Any]:  # fmt: skip
+                      inside_share: float = 0.0, rescore: bool = False) -> dict[str, Any]:  # fmt: skip
     """Train and score every variant (or the named ``variants``) once per seed on state
     observations, or on the tokens of the image backbone in ``backbone_dir``; returns the
-    JSON of ``odeplan bench world-model``. ``limit``: use the file's first episodes only."""
+    JSON of ``odeplan bench world-model``. ``limit``: use the file's first episodes only.
+    ``rescore``: score the models already trained in ``out`` again (after a change of the
+    scoring), keeping their previous scores as ``scores.previous.json``; models not yet
+    scored are trained as usual."""
     names = list(variants) if variants else [*VARIANTS, EVERY_THIRD]
     known = [*VARIANTS, EVERY_THIRD, *CHOICES]
     unknown = [n for n in names if n not in known]
@@ -248,7 +253,11 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
             scored = run / "scores.json"
             model_kw, loss_kw, train_kw = CHOICES[name] if name in CHOICES else (*VARIANTS.get(name, ({}, {})), {})
             check_same_loss(run, LossConfig(**loss_kw))
-            if scored.exists():
+            if scored.exists() and rescore:
+                kept = run / "scores.previous.json"
+                if not kept.exists():  # the first scores stay; a second rescore replaces only the newest
+                    scored.replace(kept)
+            elif scored.exists():
                 runs.setdefault(name, {})[seed] = json.loads(scored.read_text())
                 continue
             if name == EVERY_THIRD:

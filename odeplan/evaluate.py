@@ -40,15 +40,30 @@ def prediction_errors(
     episodes: list[np.ndarray],
     timestamps: list[np.ndarray],
     horizons: tuple[int, ...] = (16, 64),
-    anchors_per_episode: int = 8,
+    anchors_per_episode: int | None = None,
     seed: int = 0,
     groups: dict[str, slice] | None = None,
 ) -> dict[str, float]:
     """Mean squared error at each horizon k [frames] of the model (``model_<k>``) and the
     baselines (``copy_<k>``, ``linear_<k>``, ``goal_<k>``) on frames inside the episodes;
     the same with held frames past the end (``..._all``); per group of dimensions; and the
-    number of scored targets (``samples_<k>``)."""
+    number of scored targets (``samples_<k>``).
+
+    By default every frame of an episode is an anchor (every one with k frames after it,
+    for the scores inside episodes); ``anchors_per_episode`` draws that many instead, with
+    replacement. Every episode weighs the same in a score (the mean over its anchors), as
+    when the same number was drawn from each, so a long episode with many anchors does not
+    outweigh the rest. Drawing 8 per episode was the default once, and on short held-out
+    sets the draw decided orderings: on door-open-v3 (20 test episodes of about 80 frames,
+    about 15 anchors each with 64 frames after them) no-decoupling scored 0.055 against
+    ODEWorld's 0.077 at 64 frames from the drawn anchors, 0.071 against 0.082 from all."""
     rng = np.random.default_rng(seed)
+
+    def draw(low: int, high: int) -> np.ndarray:
+        if anchors_per_episode is None:
+            return np.arange(low, high)
+        return rng.integers(low, high, anchors_per_episode)
+
     out: dict[str, list[float]] = {}
     kmax = max(horizons)
 
@@ -58,26 +73,26 @@ def prediction_errors(
         guesses = {"model": pred, "copy": states[anchors], "linear": linear, "goal": states[-1:]}
         for name, guess in guesses.items():
             guess = np.broadcast_to(guess, truth.shape)
-            out.setdefault(f"{name}_{tag}", []).extend(_sq_error(guess, truth))
+            out.setdefault(f"{name}_{tag}", []).append(float(np.mean(_sq_error(guess, truth))))
             if held:
                 continue
             for group, dims in (groups or {}).items():
-                out.setdefault(f"{name}_{tag}/{group}", []).extend(_sq_error(guess, truth, dims))
+                out.setdefault(f"{name}_{tag}/{group}", []).append(float(np.mean(_sq_error(guess, truth, dims))))
 
     for states, ts in zip(episodes, timestamps, strict=True):
         t = states.shape[0]
         frame_tau = float(np.median(np.diff(ts))) / world.horizon_s
         goal = torch.from_numpy(states[-1:])
-        anchors = rng.integers(1, t, anchors_per_episode)  # anywhere: targets past the end are held
+        anchors = draw(1, t)  # anywhere: targets past the end are held
         taus = torch.arange(kmax + 1, dtype=torch.float32) * frame_tau
         pred = world.predict(torch.from_numpy(states[anchors]), goal.expand(len(anchors), -1, -1), taus).numpy()
         for k in horizons:
             ends = anchors + k
-            out.setdefault(f"past_end_share_{k}", []).extend((ends > t - 1).astype(float).tolist())
+            out.setdefault(f"past_end_share_{k}", []).append(float(np.mean(ends > t - 1)))
             score(k, True, pred[k], states, anchors, states[np.minimum(ends, t - 1)])
             if t - k < 2:
                 continue  # the episode is too short for this horizon
-            inside = rng.integers(1, t - k, anchors_per_episode)
+            inside = draw(1, t - k)
             grid = torch.arange(k + 1, dtype=torch.float32) * frame_tau
             ahead = world.predict(torch.from_numpy(states[inside]), goal.expand(len(inside), -1, -1), grid)[-1]
             score(k, False, ahead.numpy(), states, inside, states[inside + k])

@@ -192,6 +192,7 @@ def _bench_world(args: argparse.Namespace) -> int:
         data, args.size, out=args.out, seeds=args.train_seeds, progress=not args.quiet, lr=args.lr or 1e-4,
         backbone_dir=args.backbone, std_floor=args.std_floor, limit=args.limit,
         variants=args.variants.split(",") if args.variants else None, inside_share=args.inside_share,
+        rescore=args.rescore,
     )  # fmt: skip
     print(world_model_tables(result))
     write_json(args.json, result)

@@ -127,8 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", default=None, help="world-model: comma-separated variants (default: all)")
     p.add_argument("--std-floor", type=positive_float, default=None, help="world-model: state std floor (0.01)")
     p.add_argument("--limit", type=positive_int, default=None, help="world-model: use the file's first N episodes")
-    p.add_argument("--inside-share", type=float, default=0.0,
-                   help="world-model: share of training targets placed inside their episode (0)")  # fmt: skip
+    p.add_argument("--inside-share", type=float, default=0.0, help="world-model: training targets inside episodes (0)")
+    p.add_argument("--rescore", action="store_true", help="world-model: score trained models again, no training")
     p.add_argument("--out", default=None, help="world-model: run folder; suite: the folder of per-task checkpoints")
     p.add_argument(
         "--suite",

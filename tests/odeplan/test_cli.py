@@ -180,9 +180,18 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     printed = capsys.readouterr().out
     assert "feature MSE 16" in printed and "beyond spread" in printed
     # a rerun finds every model scored and trains nothing
+    train_variant = bench_world.train_variant
     monkeypatch.setattr(bench_world, "train_variant", lambda *a, **k: pytest.fail("retrained a finished model"))
     assert main([*argv, "--json", str(tmp_path / "again.json")]) == 0
     assert json.loads((tmp_path / "again.json").read_text())["test"] == result["test"]
+    # --rescore scores the trained models again, trains none, and keeps the first scores
+    monkeypatch.setattr(bench_world, "train_variant", train_variant)
+    monkeypatch.setattr(train_module.Trainer, "run", lambda *a, **k: pytest.fail("trained in a rescore"))
+    first = tmp_path / "bw" / "odeworld-s0" / "scores.json"
+    before = first.read_text()
+    assert main([*argv, "--rescore", "--variants", "odeworld", "--json", str(tmp_path / "re.json")]) == 0
+    assert (tmp_path / "bw" / "odeworld-s0" / "scores.previous.json").read_text() == before
+    assert json.loads((tmp_path / "re.json").read_text())["test"]["odeworld"] == result["test"]["odeworld"]
     saved = tmp_path / "bw" / "odeworld-s1" / "checkpoint" / "config.json"
     config = json.loads(saved.read_text())
     config["loss"]["rollout_weight"] = 2.0  # trained under another default: not to be scored as today's

@@ -45,13 +45,27 @@ def test_inside_scores_leave_out_the_held_goal_frames():
     assert errors["linear_64_all"] > 100
     assert errors["past_end_share_64"] > 0.6 and errors["past_end_share_16"] < 0.4
     assert errors["goal_64_all"] < errors["goal_64"]
-    assert errors["samples_64"] == 4 * 8
+    assert errors["samples_64"] == 4 * 15  # every anchor 1…15 has its 64th frame in an 80-frame episode
+    drawn = prediction_errors(world, episodes, stamps, horizons=(16, 64), anchors_per_episode=8)
+    assert drawn["samples_64"] == 4 * 8 and drawn["linear_64"] == 0.0
+
+
+def test_every_episode_weighs_the_same_however_many_anchors_it_has():
+    """A short ramp and a long one twice as steep: copying is 64 frames short on both, four
+    times as costly on the steep one, and the score is the mean of the two episodes' errors
+    (not pulled towards the long one's 135 anchors against the short one's 15)."""
+    (short,), (short_ts,) = ramp_episodes(n=1, t=80)
+    (long,), (long_ts,) = ramp_episodes(n=1, t=200)
+    errors = prediction_errors(small_world(), [short, 2 * long], [short_ts, long_ts], horizons=(64,))
+    per_short = (64.0**2 + 32.0**2) / 2
+    np.testing.assert_allclose(errors["copy_64"], (per_short + 4 * per_short) / 2)
+    assert errors["samples_64"] == 15 + 135
 
 
 def test_episodes_too_short_for_a_horizon_are_left_out_of_it():
     episodes, stamps = ramp_episodes(n=2, t=40)
     errors = prediction_errors(small_world(), episodes, stamps, horizons=(16, 64))
-    assert "model_64" not in errors and "model_64_all" in errors and errors["samples_16"] == 16
+    assert "model_64" not in errors and "model_64_all" in errors and errors["samples_16"] == 2 * 23
 
 
 def test_interpolators_get_the_same_two_frames(monkeypatch):
