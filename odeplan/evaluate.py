@@ -112,8 +112,11 @@ def drift_profile(
     [frames], the error of the integrated latent against f_dyn of the recorded frame
     (``latent_error_<k>``, per dimension; z has unit variance, so 2 is no relation at all)
     and how far it has left f_dyn's LayerNorm sphere, |RMS(z) − 1| (``latent_norm_drift_<k>``:
-    every encoded latent has ≈ 0, the LayerNorm's eps aside); and how well v_θ fits ż on the recorded frames
-    (``field_fit``: ‖v − ż‖² / ‖ż‖², what L_v trains, held out). Frames inside episodes only."""
+    every encoded latent has ≈ 0, the LayerNorm's eps aside); the state error the prediction
+    would have were its latent exact, ‖g_dyn(f_dyn(s_k; s_0); s_0) − s_k‖² (``decode_floor_<k>``:
+    what the encoder and decoder cost at that distance from the anchor, before integration);
+    and how well v_θ fits ż on the recorded frames (``field_fit``: ‖v − ż‖² / ‖ż‖², what L_v
+    trains, held out). Frames inside episodes only."""
     from odeplan.ptflow.loss import LossConfig, latent_velocity
     from odeplan.ptflow.targets import sg_derivative
 
@@ -135,8 +138,11 @@ def drift_profile(
         z = world.latents(s_0, goal, torch.arange(kmax + 1, dtype=torch.float32) * frame_tau)
         with torch.inference_mode():
             for k in horizons:
-                truth = model.encode(torch.from_numpy(states[anchors + k]), s_0)
+                target = torch.from_numpy(states[anchors + k])
+                truth = model.encode(target, s_0)
                 acc.setdefault(f"latent_error_{k}", []).append(float(((z[k] - truth) ** 2).mean()))
+                floor = float(((model.decode(truth, s_0) - target) ** 2).mean())
+                acc.setdefault(f"decode_floor_{k}", []).append(floor)
                 drift = (z[k].pow(2).mean(-1).sqrt() - 1).abs().mean()
                 acc.setdefault(f"latent_norm_drift_{k}", []).append(float(drift))
         later = np.minimum(anchors + rng.integers(0, kmax + 1, len(anchors)), t - 1)
