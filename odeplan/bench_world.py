@@ -84,6 +84,7 @@ CHOICES: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
     "odeworld_rollout_8": ({}, {"rollout_weight": 1.0, "ahead": 8}, {}),
     # the decoupling ablation again with the rollout term on both sides
     "no_decoupling_rollout": ({"decoupled": False}, {"rollout_weight": 1.0}, {}),
+    "odeworld_rec_both_sides": ({}, {"rec_both_sides": True}, {}),  # L_rec before s_0 too (backward)
 }
 SPLITS = ("validation", "test")
 

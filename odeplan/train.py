@@ -254,7 +254,8 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         lr_world, lr_velocity = self.set_lr()
         ahead, drawn = self.loss_config.frames_ahead()
-        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead=ahead, draw_ahead=drawn).to(self.device)
+        before = self.loss_config.rec_both_sides
+        batch = self.sampler.sample(self.rng, self.config.batch_episodes, ahead, drawn, before).to(self.device)
         loss, terms = self.loss_module(batch)
         if (self.step + 1) % self.config.log_every == 0 and self.world_size == 1:  # how the terms share f_dyn
             terms.update(encoder_gradient_shares(self.model, batch, self.loss_config))
@@ -268,20 +269,9 @@ class Trainer:
     def run(self, progress: bool = True) -> dict[str, float]:
         writer = self.rank == 0
         log_path = self.out / "log.csv"
-        fields = [
-            "step",
-            "loss",
-            "rec",
-            "velocity",
-            *(["rollout"] if self.loss_config.rollout_weight > 0 else []),
-            "zdot_over_zvar",
-            "grad_norm",
-            "grad_rec_encoder",
-            "grad_velocity_encoder",
-            "lr_world",
-            "lr_velocity",
-            "seconds",
-        ]
+        fields = ["step", "loss", "rec", "velocity", *(["rollout"] if self.loss_config.rollout_weight > 0 else []),
+                  *(["rec_before"] if self.loss_config.rec_both_sides else []), "zdot_over_zvar", "grad_norm",
+                  "grad_rec_encoder", "grad_velocity_encoder", "lr_world", "lr_velocity", "seconds"]  # fmt: skip
         if writer:
             self.out.mkdir(parents=True, exist_ok=True)
             checkpoint.truncate_log(log_path, self.step)  # rows logged after the checkpoint by a killed run

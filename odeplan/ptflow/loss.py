@@ -66,7 +66,13 @@ class LossConfig:
     (README, bench world-model).
     Off by default: in closed loop on Push (600 episodes, three sequential heads per world
     model, choice seeds, seven disturbance families) heads on a λ_roll = 1 model scored
-    294–302 of 350 against 306–309 on the plain one (README)."""
+    294–302 of 350 against 306–309 on the plain one (README).
+
+    rec_both_sides (first-order only; off, the paper's, by default): L_rec also on a frame
+    drawn as far before s_0 as s_t lies after it (``rec_before`` in the log), so that the
+    decoupled autoencoder covers the states backward prediction reaches. Trained on s_t
+    after s_0 alone, g_dyn(f_dyn(s_{a−16}; s_a); s_a) erred 0.31–0.43 on door-open-v3
+    against 0.0003 for the frame 16 after (README)."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
@@ -78,6 +84,7 @@ class LossConfig:
     normalise_velocity: bool = False
     velocity_units: str = "frame"
     rollout_weight: float = 0.0
+    rec_both_sides: bool = False
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -90,6 +97,8 @@ class LossConfig:
             raise UsageError(f"velocity_units must be one of {list(VELOCITY_UNITS)}, got {self.velocity_units!r}")
         if self.rollout_weight < 0 or (self.rollout_weight > 0 and self.objective != "first_order"):
             raise UsageError(f"rollout_weight must be ≥ 0, and > 0 only with PT-Flow, got {self.rollout_weight}")
+        if self.rec_both_sides and self.objective != "first_order":
+            raise UsageError(f"rec_both_sides is a PT-Flow option, not for the {self.objective!r} objective")
         if self.rec_weight < 0 or self.velocity_weight < 0 or self.fd_step <= 0:
             raise UsageError("loss weights must be ≥ 0 and fd_step > 0")
 
@@ -152,6 +161,12 @@ def first_order_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple
     parts = {"rec": rec, "velocity": vel}
     if config.rollout_weight > 0:
         parts["rollout"] = _rollout_error(model, z_t, z_0, c, batch)
+    if config.rec_both_sides:
+        if batch.s_before is None:
+            raise UsageError("rec_both_sides needs samples drawn with before=True")
+        model.check_tokens(batch.s_before, "s_before")
+        earlier = model.decode(model.encode(batch.s_before, batch.s_0), batch.s_0)
+        parts["rec_before"] = F.mse_loss(earlier, batch.s_before)
     return parts, {"zdot_over_zvar": ratio}
 
 
@@ -210,11 +225,13 @@ def objective_parts(model: PTFlow, batch: Sample, config: LossConfig) -> tuple[P
 
 
 def weighted(parts: Parts, config: LossConfig) -> torch.Tensor:
-    """λ_rec · rec + λ_v · velocity (+ λ_roll · rollout); the paper's consistency objective
-    has no rec term."""
+    """λ_rec · rec + λ_v · velocity (+ λ_roll · rollout, + λ_rec · rec_before); the paper's
+    consistency objective has no rec term."""
     loss = config.velocity_weight * parts["velocity"]
     if "rollout" in parts:
         loss = loss + config.rollout_weight * parts["rollout"]
+    if "rec_before" in parts:
+        loss = loss + config.rec_weight * parts["rec_before"]
     return loss + config.rec_weight * parts["rec"] if "rec" in parts else loss
 
 

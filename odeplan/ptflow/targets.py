@@ -57,6 +57,7 @@ class Sample:
     s_ahead: torch.Tensor | None = None  # the state ``ahead`` frames after s_t (held at the end)
     tau_ahead: torch.Tensor | None = None
     frame_tau: torch.Tensor | None = None  # (B,): the length in τ of a frame of each sample's episode
+    s_before: torch.Tensor | None = None  # a frame as far before s_0 as s_t is after it (held at the first)
 
     def to(self, device: torch.device) -> Sample:
         """The batch on ``device`` (itself when it is there already)."""
@@ -114,11 +115,14 @@ class TargetSampler:
                 raise UsageError(f"input_noise must be {self.episodes[0].shape[-1]} stds >= 0, got {sigma}")
             self.input_noise = sigma
 
-    def sample(self, rng: np.random.Generator, episodes: int, ahead: int = 0, draw_ahead: bool = False) -> Sample:
+    def sample(
+        self, rng: np.random.Generator, episodes: int, ahead: int = 0, draw_ahead: bool = False, before: bool = False
+    ) -> Sample:
         """``episodes`` episodes drawn with replacement, ``windows`` samples each; with
         ``ahead`` > 0 also the state that many frames after s_t (``draw_ahead``: a number of
-        frames drawn per sample from 1…ahead)."""
-        s0, st, sd, goal, tau, sa, ta, ft = [], [], [], [], [], [], [], []
+        frames drawn per sample from 1…ahead); with ``before`` also the frame as many frames
+        before s_0 as s_t lies after it, held at the first frame (``Sample.s_before``)."""
+        s0, st, sd, goal, tau, sa, ta, ft, sb = [], [], [], [], [], [], [], [], []
         for e in rng.integers(0, len(self.episodes), episodes):
             states, taus, dtau = self.episodes[e], self.taus[e], self.frame_tau[e]
             t = states.shape[0]
@@ -140,6 +144,8 @@ class TargetSampler:
                 held_j = np.minimum(j, t - 1)
                 sa.append(states[held_j])
                 ta.append(taus[held_j] - taus[i0] + (j - held_j) * dtau)
+            if before:
+                sb.append(states[np.maximum(i0 - k, 0)])
         if self.input_noise is not None:  # drawn last, so the same rng gives the same samples with or without
             start = np.concatenate(s0)
             s0 = [start + rng.normal(0.0, 1.0, start.shape).astype(np.float32) * self.input_noise]
@@ -149,4 +155,4 @@ class TargetSampler:
 
         return Sample(tensor(s0), tensor(st), tensor(sd), tensor(goal), tensor(tau),
                       s_ahead=tensor(sa) if ahead else None, tau_ahead=tensor(ta) if ahead else None,
-                      frame_tau=tensor(ft))  # fmt: skip
+                      frame_tau=tensor(ft), s_before=tensor(sb) if before else None)  # fmt: skip

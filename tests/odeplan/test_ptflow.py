@@ -308,3 +308,33 @@ def test_rollout_term_adds_the_integrated_latent_match_to_pt_flow():
         LossConfig(rollout_weight=-1.0)
     with pytest.raises(UsageError, match="ahead > 0"):
         objective_parts(model, batch_for(model, 4), LossConfig(rollout_weight=1.0))
+
+
+def test_reconstruction_on_both_sides_draws_the_frame_as_far_before_the_anchor_and_trains_on_it():
+    """rec_both_sides adds L_rec on s_before, the frame as far before s_0 as s_t is after it
+    (held at the first frame), and leaves PT-Flow's two terms as they are."""
+    from odeplan.ptflow.loss import objective_loss, objective_parts
+
+    ramp = np.arange(60, dtype=np.float32)[:, None, None].repeat(3, axis=2)  # frame index in every feature
+    sampler = TargetSampler([ramp], [np.arange(60) * 0.05], windows=64)
+    batch = sampler.sample(np.random.default_rng(0), 2, before=True)
+    after = batch.s_t[:, 0, 0] - batch.s_0[:, 0, 0]
+    expected = torch.clamp(batch.s_0[:, 0, 0] - after, min=0.0)
+    inside = batch.s_t[:, 0, 0] < 59  # targets held at the last frame have a shorter span than their offset
+    assert torch.equal(batch.s_before[inside, 0, 0], expected[inside]) and (expected[inside] == 0).any()
+    assert sampler.sample(np.random.default_rng(0), 2).s_before is None
+    model = small_model()
+    batch = batch_for(model)
+    batch.s_before = torch.randn_like(batch.s_0)
+    plain, _ = objective_parts(model, batch, LossConfig())
+    parts, _ = objective_parts(model, batch, LossConfig(rec_both_sides=True))
+    assert set(parts) == {"rec", "velocity", "rec_before"}
+    assert float(parts["rec"].detach()) == pytest.approx(float(plain["rec"].detach()), rel=1e-6)
+    rebuilt = model.decode(model.encode(batch.s_before, batch.s_0), batch.s_0).detach()
+    assert float(parts["rec_before"].detach()) == pytest.approx(float(((rebuilt - batch.s_before) ** 2).mean()))
+    loss, terms = objective_loss(model, batch, LossConfig(rec_both_sides=True, rec_weight=2.0))
+    assert float(loss.detach()) == pytest.approx(2 * terms["rec"] + terms["velocity"] + 2 * terms["rec_before"])
+    with pytest.raises(UsageError, match="rec_both_sides"):
+        LossConfig(objective="consistency_latent", rec_both_sides=True)
+    with pytest.raises(UsageError, match="before=True"):
+        objective_parts(model, batch_for(model), LossConfig(rec_both_sides=True))

@@ -136,6 +136,9 @@ def test_log_shows_how_the_two_terms_share_the_encoder_and_older_logs_keep_their
     make_trainer(tmp_path / "rolled", steps=3, loss=LossConfig(rollout_weight=1.0)).run(progress=False)
     rows = list(csv.DictReader((tmp_path / "rolled" / "log.csv").open()))
     assert len(rows) == 3 and all(float(r["rollout"]) > 0 for r in rows)  # the third term is logged too
+    make_trainer(tmp_path / "both", steps=3, loss=LossConfig(rec_both_sides=True)).run(progress=False)
+    rows = list(csv.DictReader((tmp_path / "both" / "log.csv").open()))
+    assert len(rows) == 3 and all(float(r["rec_before"]) > 0 for r in rows)
     older = tmp_path / "older"
     older.mkdir()
     (older / "log.csv").write_text("step,loss,rec,velocity\n")  # a log from before the gradient columns
