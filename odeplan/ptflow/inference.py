@@ -37,11 +37,14 @@ class Prepared:
     def __init__(self, module: nn.Module, build: Callable[[nn.Module], Any]) -> None:
         self.module, self.build = module, build
         self.tensors = [*module.parameters(), *module.buffers()]
-        self.key: tuple[tuple[int, int], ...] | None = None
+        self.key: tuple[int, ...] | None = None
         self.value: Any = None
 
     def get(self) -> Any:
-        key = tuple((t.data_ptr(), t._version) for t in self.tensors)
+        # every in-place write bumps its tensor's version; a move (``.to``) gives every tensor new
+        # storage, so the first one's address tells it (read per plan: kept to one pass)
+        tensors = self.tensors
+        key = (tensors[0].data_ptr() if tensors else 0, *[t._version for t in tensors])
         if key != self.key:
             with torch.inference_mode():
                 self.value = self.build(self.module)
@@ -147,9 +150,9 @@ def encode(encoder: Any, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:
 def _head_weights(head: Any) -> dict[str, Any]:
     """The head's MLPs, each with the output scaling and its share 1/members of the mean
     folded into its last layer and the GELUs' factors into the layers around them
-    (``_gelu``). The input standardisation stays a subtraction and a division: folded into
-    the first layer, x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ) cancels large terms where σ is small
-    against μ and loses float32 digits (1e-5 rad)."""
+    (``_gelu``), then stacked into one network (``_stacked``). The input standardisation
+    stays a subtraction and a division: folded into the first layer, x (W₁ / σ)ᵀ + (b₁ − W₁ μ / σ)
+    cancels large terms where σ is small against μ and loses float32 digits (1e-5 rad)."""
     shape = (head.config.subgoals + 1, head.layout.dim)
     share = 1.0 / len(head.members)
     out_std = torch.broadcast_to(head.out_std.detach(), shape).reshape(-1) * share
@@ -167,23 +170,45 @@ def _head_weights(head: Any) -> dict[str, Any]:
         last = len(weights) - 1
         members.append([_scaled(w, 1.0 if i == 0 else _SQRT1_2, 1.0 if i == last else _SQRT1_2)
                         for i, w in enumerate(weights)])  # fmt: skip
-    return {"mean": head.in_mean.detach(), "std": head.in_std.detach(), "members": members}
+    return {"mean": head.in_mean.detach(), "std": head.in_std.detach(), **_stacked(members)}
+
+
+def _stacked(members: list[list[tuple[torch.Tensor, torch.Tensor]]]) -> dict[str, Any]:
+    """M same-shaped MLPs (each a list of two or more transposed layers) as one, whose output is the sum of
+    theirs: the first layers side by side (one product of width M·H), the hidden layers as
+    one batched product over the members ((M, H, H)), the last layers one above the other
+    (the sum over members is then the product's own sum). An ensemble of four costs about
+    what one member costs in operations (a plan at batch 1 is mostly per-operation cost)."""
+    first = (torch.cat([m[0][0] for m in members], dim=1).contiguous(), torch.cat([m[0][1] for m in members]))
+    if len(members) == 1:  # one member: its hidden layers as they are
+        hidden = members[0][1:-1]
+    else:
+        hidden = [
+            (torch.stack([m[i][0] for m in members]).contiguous(), torch.stack([m[i][1] for m in members]).unsqueeze(1))
+            for i in range(1, len(members[0]) - 1)
+        ]
+    last = (torch.cat([m[-1][0] for m in members], dim=0).contiguous(), sum(m[-1][1] for m in members))
+    return {"first": first, "hidden": hidden, "last": last, "members": len(members)}
 
 
 def head_targets(head: Any, x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the MLPs in physical
-    units, summed (each carries its share of the mean), the first ``relative_dims`` values then
-    measured from ``reference`` (B, relative_dims)."""
+    """``InverseDynamics.targets`` (B, n + 1, dim) in its inference form: the members' MLPs as
+    one stacked network in physical units (``_stacked``; each member carries its share of the
+    mean), the first ``relative_dims`` values then measured from ``reference``
+    (B, relative_dims)."""
     w = prepared(head, _head_weights)
     xs = (x - w["mean"]) / w["std"]
-    y: torch.Tensor | None = None
-    for layers in w["members"]:
-        h = xs
-        for wt, b in layers[:-1]:
+    h = _gelu(torch.addmm(w["first"][1], xs, w["first"][0]))  # (B, M·H)
+    if w["members"] == 1:
+        for wt, b in w["hidden"]:
             h = _gelu(torch.addmm(b, h, wt))
-        wt, b = layers[-1]
-        y = torch.addmm(b, h, wt) if y is None else torch.addmm(y + b, h, wt)
-    assert y is not None
+    elif w["hidden"]:
+        batch, members = h.shape[0], w["members"]
+        h = h.view(batch, members, -1).transpose(0, 1)  # (M, B, H): one member per batched product
+        for wt, b in w["hidden"]:
+            h = _gelu(torch.baddbmm(b, h, wt))
+        h = h.transpose(0, 1).reshape(batch, -1)
+    y = torch.addmm(w["last"][1], h, w["last"][0])
     y = y.view(x.shape[0], head.config.subgoals + 1, head.layout.dim)
     y[..., : head.layout.relative_dims] += reference.unsqueeze(1)
     return y

@@ -211,7 +211,9 @@ class PTFlow(nn.Module):
         n, c = self.config.tokens
         if s.ndim != 3 or tuple(s.shape[1:]) != (n, c):
             raise UsageError(f"{name} must be feature tokens (B, {n}, {c}), got shape {tuple(s.shape)}")
-        if not torch.isfinite(s).all():
+        # one reduction on the way that always succeeds: the sum is finite unless an element is
+        # NaN or infinite or the sum overflows, which the element-wise test then tells apart
+        if not math.isfinite(float(s.sum())) and not torch.isfinite(s).all():
             raise UsageError(f"{name} holds NaN or inf")
 
     def encode(self, s_t: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:

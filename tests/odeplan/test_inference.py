@@ -99,13 +99,15 @@ def test_a_dense_rk4_plan_through_the_inference_forms_matches_the_modules():
     torch.testing.assert_close(fast, reference.detach(), **TOL)
 
 
-@pytest.mark.parametrize("members", [1, 3])
-def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics(members):
+@pytest.mark.parametrize(("members", "depth"), [(1, 3), (3, 3), (4, 1)])
+def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics(members, depth):
     """Inputs that barely vary around a large mean (a block's height, a finger) are where a
     standardisation folded into the first layer would cancel float32 digits. An ensemble's
-    inference form sums its members with the mean's shares folded in."""
+    inference form stacks its members into one network (side by side, batched over members,
+    one above the other) with the mean's shares folded in; a row alone gets what it gets in a
+    batch."""
     rng = np.random.default_rng(0)
-    config = IDMConfig(mode="sequential", hidden=32, depth=3, members=members)
+    config = IDMConfig(mode="sequential", hidden=32, depth=depth, members=members)
     in_dim, out = 20, (config.subgoals + 1, 8)
 
     def stats() -> dict[str, np.ndarray]:
@@ -124,6 +126,9 @@ def test_the_heads_inference_form_keeps_its_precision_and_follows_new_statistics
         with torch.inference_mode():
             fast = head.targets(x, reference)
         torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)  # rad and m: far below 1e-4
+        with torch.inference_mode():
+            alone = head.targets(x[2:3], reference[2:3])
+        torch.testing.assert_close(alone, fast[2:3], rtol=1e-5, atol=1e-5)  # batched products round differently
         other = InverseDynamics(config, in_dim, stats())
         head.load_state_dict({**head.state_dict(), **{k: v for k, v in other.state_dict().items() if "mean" in k
                                                      or "std" in k}})  # fmt: skip

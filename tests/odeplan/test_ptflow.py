@@ -146,6 +146,11 @@ def test_bad_inputs_raise_typed_errors():
     bad[0, 0, 0] = float("nan")
     with pytest.raises(UsageError, match="s_0 holds NaN"):
         ptflow_loss(model, Sample(bad, batch.s_t, batch.s_dot, batch.goal, batch.tau), LossConfig())
+    bad[0, 0, 0], bad[1, 0, 0] = float("inf"), float("-inf")  # their sum is NaN, each alone infinite
+    with pytest.raises(UsageError, match="goal holds NaN or inf"):
+        model.check_tokens(bad, "goal")
+    huge = torch.full_like(batch.s_0, 3e38)  # finite, though their float32 sum overflows
+    model.check_tokens(huge, "goal")
     with pytest.raises(UsageError, match="jvp must be one of"):
         LossConfig(jvp="reverse")
     with pytest.raises(UsageError, match="divisible by heads"):
