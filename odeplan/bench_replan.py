@@ -72,6 +72,28 @@ def _observation(obs: str, batch: int, rng: np.random.Generator, state_dim: int)
     return out
 
 
+def torch_op_us(repeats: int = 300) -> float:
+    """This machine's cost of one small tensor operation [µs], median over ``repeats``: a chain
+    of the operations a plan is made of at batch 1 (a 1×256 by 256×256 product with its bias,
+    the two operations of the head's exact GELU), on the calling thread. A plan's time at batch
+    1 is mostly its count of such operations, so its time over this figure compares machines
+    that differ several times in speed (a figure from another machine is not a baseline)."""
+    gen = torch.Generator().manual_seed(0)
+    w, b = torch.randn(256, 256, generator=gen) / 16, torch.randn(256, generator=gen)
+    x = torch.randn(1, 256, generator=gen)
+    samples = []
+    with torch.inference_mode():
+        for k in range(repeats + 10):
+            start = time.perf_counter()
+            h = x
+            for _ in range(4):
+                u = torch.addmm(b, h, w)
+                h = torch.addcmul(u, u, torch.erf(u))
+            if k >= 10:  # warm-up
+                samples.append((time.perf_counter() - start) * 1e6 / 12)
+    return float(np.median(samples))
+
+
 def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: bool = False) -> dict[str, float]:
     """Median and p99 [ms] of each stage over ``repeats`` plans."""
     rng = np.random.default_rng(0)
@@ -263,7 +285,8 @@ def bench_checkpoint(
     """Every head of a trained checkpoint (``idm-<mode>/``, ``bc/``) timed on one thread by
     ``time_checkpoint_head`` from a real observation and goal of its task; with ``onnx``,
     each head exported and timed again on ONNX Runtime (``odeplan.runtime``, numpy only
-    around the graph; a camera checkpoint's estimator stays in torch), in the same run."""
+    around the graph; a camera checkpoint's estimator stays in torch), in the same run; and
+    ``torch_op_us``, the machine's cost of one small operation, to read the figures against."""
     from tqdm import tqdm
 
     root = Path(checkpoint)
@@ -276,6 +299,7 @@ def bench_checkpoint(
     torch.set_num_threads(1)
     out: dict[str, Any] = {"checkpoint": str(root), "threads": 1, "heads": {}}
     try:
+        out["torch_op_us"] = torch_op_us()
         for head in tqdm(heads, desc="bench replan (checkpoint)", disable=not progress):
             planner = Planner.load(root / "world", root / head)
             out["heads"][head] = time_checkpoint_head(planner, observation, goal, batches, repeats)

@@ -268,7 +268,8 @@ def checkpoint_table(result: dict[str, Any]) -> str:
                          f"{share:.0%}" if share is not None else "", row["replans_per_s"], step])  # fmt: skip
     header = ["head", "batch", "encode ms", "integrate ms", "head ms", "plan p50 ms", "plan p99 ms",
               "outside networks", "replans/s", "step p50 / p99 ms"]  # fmt: skip
-    return f"{result['checkpoint']} (one thread)\n" + table(rows, header)
+    machine = f", one small tensor operation here {result['torch_op_us']:.1f} µs" if "torch_op_us" in result else ""
+    return f"{result['checkpoint']} (one thread{machine})\n" + table(rows, header)
 
 
 def _has_onnx() -> bool:

@@ -150,6 +150,7 @@ def test_bench_replan_times_every_shipped_head_from_a_real_observation():
         env.close()
     result = bench_checkpoint(shipped_checkpoint("push"), observation, goal, batches=(1, 8), repeats=8, progress=False)
     assert set(result["heads"]) == {"bc", "idm-sequential", "idm-velocity"}
+    assert 0 < result["torch_op_us"] < 1e3  # the machine's yardstick beside its figures
     for head, r in result["heads"].items():
         assert [row["batch"] for row in r["plan"]] == [1, 8], head
         for row in r["plan"]:
