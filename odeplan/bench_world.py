@@ -31,7 +31,8 @@ scored in PSNR and SSIM against the recorded frames.
 Each trained model keeps its folder (``<out>/<variant>-s<seed>/``) and its scores
 (``scores.json``): a rerun of the same command skips what is done and resumes a model
 cut off mid-training, and processes given different ``--train-seeds`` can share one
-``--out`` and be gathered by a last run with all of them.
+``--out`` and be gathered by a last run with all of them: a model being trained by another
+process is waited for, never trained twice (``odeplan.run_claim``).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from odeplan.evaluate import (
 )
 from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, sg_derivative
+from odeplan.run_claim import claim, release
 from odeplan.train import Trainer, sampler_for, size_preset, state_episodes
 from odeplan.world import ODEWorld
 
@@ -258,20 +260,25 @@ def bench_world_model(data: str | Path, size: str = "ci", out: str | Path | None
                 kept = run / "scores.previous.json"
                 if not kept.exists():  # the first scores stay; a second rescore replaces only the newest
                     scored.replace(kept)
-            elif scored.exists():
+                else:
+                    scored.unlink()
+            if scored.exists() or not claim(run, scored):  # done, here or by another process sharing --out
                 runs.setdefault(name, {})[seed] = json.loads(scored.read_text())
                 continue
-            if name == EVERY_THIRD:
-                train = splits["train"]
-                sub = Split([e[::3] for e in train.episodes], [ts[::3] for ts in train.stamps])
-                world = train_variant(run, {}, {}, size, backbone, sub, seed, lr, progress, inside_share)
-            else:
-                share = train_kw.get("inside_share", inside_share)
-                world = train_variant(run, model_kw, loss_kw, size, backbone, splits["train"], seed, lr, progress,
-                                      share)  # fmt: skip
-            result = {s: score_world(world, splits[s], backbone, name == EVERY_THIRD) for s in SPLITS}
-            result["training"] = training_summary(run / "log.csv")
-            scored.write_text(json.dumps(result, indent=1))
+            try:
+                if name == EVERY_THIRD:
+                    train = splits["train"]
+                    sub = Split([e[::3] for e in train.episodes], [ts[::3] for ts in train.stamps])
+                    world = train_variant(run, {}, {}, size, backbone, sub, seed, lr, progress, inside_share)
+                else:
+                    share = train_kw.get("inside_share", inside_share)
+                    world = train_variant(run, model_kw, loss_kw, size, backbone, splits["train"], seed, lr,
+                                          progress, share)  # fmt: skip
+                result = {s: score_world(world, splits[s], backbone, name == EVERY_THIRD) for s in SPLITS}
+                result["training"] = training_summary(run / "log.csv")
+                scored.write_text(json.dumps(result, indent=1))
+            finally:
+                release(run)
             runs.setdefault(name, {})[seed] = result
             last[name] = world
     summary: dict[str, Any] = {

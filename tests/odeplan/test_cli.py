@@ -168,6 +168,7 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     assert result["obs"] == "pixels (conv)" and result["lr"] == 1e-3 and result["seeds"] == [0, 1]
     assert result["std_floor"] is None  # frames are not normalised by a state std
     assert result["episodes"] == {"train": 2, "validation": 1, "test": 1}
+    assert not list((tmp_path / "bw").glob("*/training.pid"))  # every claim released once scored
     for name in bench_world.VARIANTS:
         scores = result["test"][name]
         assert all(len(scores[k]["values"]) == 2 for k in ("psnr_16", "ssim_16", "dyn_recon_psnr", "model_16")), name
