@@ -324,7 +324,7 @@ def train_world_model(
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float | None = None,
     obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
-    rollout_weight: float = 0.0,
+    rollout_weight: float = 0.0, rec_both_sides: bool = False,
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
@@ -333,8 +333,8 @@ def train_world_model(
     floor of a state model's normalisation (``STD_FLOOR`` unless given); ``obs_noise``
     ((key, std) pairs in each key's units): noise on the state each training sample starts
     from (state models);
-    ``velocity_units``: 'frame' or 'tau', the units of L_v, and ``rollout_weight`` λ_roll
-    (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
+    ``velocity_units``: 'frame' or 'tau', the units of L_v, ``rollout_weight`` λ_roll and
+    ``rec_both_sides`` (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
     held-out scores are computed on the CPU. A state model's normalisation is fitted on the
     training episodes only."""
     from odeplan.evaluate import prediction_errors, reconstruction_error
@@ -364,7 +364,8 @@ def train_world_model(
     config = preset.train_config(steps, seed=seed, lr=lr, device=device)
     sampler = sampler_for(config, train_eps, train_ts, noise)
     loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
-                      velocity_units=velocity_units, rollout_weight=rollout_weight)  # fmt: skip
+                      velocity_units=velocity_units, rollout_weight=rollout_weight,
+                      rec_both_sides=rec_both_sides)  # fmt: skip
     trainer = Trainer(
         preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0]),
         loss,

@@ -14,6 +14,8 @@ LATENCY_HELP = (
     "the run gives the same results on any machine and load (default: measured)"
 )
 TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3, metaworld-torque:<task>-v3 or gym:Pusher-v5"
+OBS_HELP = ("what the policy reads, choosing the shipped checkpoint: state (object poses from the simulator) or "
+            "pixels (camera frames and proprioception)")  # fmt: skip
 
 
 def task_name(text: str) -> str:

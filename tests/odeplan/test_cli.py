@@ -117,9 +117,11 @@ def test_train_and_predict_on_state_and_pixel_observations(tmp_path):
     collect("reach", 4, data, image_size=16, progress=False)
     run = tmp_path / "state"
     assert main(["train", "--data", str(data), "--out", str(run), "--size", "ci", "--steps", "20", "--quiet",
-                 "--obs-noise", "joint_states=0.005,object_state=0.003"]) == 0  # fmt: skip
+                 "--obs-noise", "joint_states=0.005,object_state=0.003", "--rec-both-sides"]) == 0  # fmt: skip
     config = json.loads((run / "checkpoint" / "config.json").read_text())
     assert min(config["backbone"]["std"]) >= 0.01 - 1e-9  # the default floor, 1 cm (or rad)
+    assert config["loss"]["rec_both_sides"] is True
+    assert "rec_before" in (run / "log.csv").read_text().splitlines()[0].split(",")
     assert main(["predict", "--checkpoint", str(run / "checkpoint"), "--data", str(data), "--frames", "10",
                  "--out", str(tmp_path / "p_state")]) == 0  # fmt: skip
     assert (tmp_path / "p_state" / "states.png").stat().st_size > 1000
