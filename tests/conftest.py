@@ -3,6 +3,10 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one core per test worker (``pytest -n``): a worker's torch would otherwise start a
+    # thread per core, and the workers' threads would crowd one another's timed plans
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mujoco
 import pytest
@@ -25,6 +29,16 @@ def panda(panda_model: mujoco.MjModel):
     data.qpos[7:9] = 0.04
     mujoco.mj_forward(panda_model, data)
     return panda_model, data, panda_arm(panda_model)
+
+
+MAX_WORKERS = 4
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``pytest -n auto``: one worker per core this process may use, at most ``MAX_WORKERS``
+    (several tests start worker processes of their own: the vectorised loop, two-process
+    training)."""
+    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
