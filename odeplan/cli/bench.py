@@ -56,7 +56,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
         demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
-        target_noise=args.target_noise, envs=_one_count(args.envs),
+        target_noise=args.target_noise, envs=_one_count(args.envs), recipe=args.recipe,
     )  # fmt: skip
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
@@ -235,9 +235,9 @@ def world_model_tables(result: dict[str, Any]) -> str:
     if drows:
         parts.append(table(drows, ["where it drifts (latent)", "‖v−ż‖²/‖ż‖²", "latent err 1", "latent err 16",
                                    "latent err 64", "off the sphere @64", "exact-latent floor @64"]))  # fmt: skip
+    interpolators = ("interp_mse", "interp_bridge_mse", "linear_interp_mse", "interp_forward_mse", "hold_interp_mse")
     extra = {**{k: base.get(k) for k in ("backward_16", "backward_copy_16", "past_end_share_64")},
-             **{k: test.get("odeworld_every_third", {}).get(k) for k in
-                ("interp_mse", "linear_interp_mse", "interp_forward_mse", "hold_interp_mse")}}  # fmt: skip
+             **{k: test.get("odeworld_every_third", {}).get(k) for k in interpolators}}  # fmt: skip
     parts.append(table([[k, _pm(v)] for k, v in extra.items() if v], ["", "value (test)"]))
     checks = [_check_row(c) for c in result["targets"]]
     parts.append(table(checks, ["target", "metric", "ours", "theirs", "beyond spread"]))

@@ -81,6 +81,13 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
         help="suite: make missing checkpoints (collect, train, train-idm) at this size",
     )
     p.add_argument(
+        "--recipe",
+        choices=("clean", "robust"),
+        default="clean",
+        help="suite --prepare: the expert's demonstrations alone (clean) or with DART and shove recoveries, "
+        "observation noise and 4-member heads (robust; README, Meta-World)",
+    )
+    p.add_argument(
         "--demos",
         type=positive_int,
         default=None,

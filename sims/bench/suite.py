@@ -6,6 +6,13 @@ the same seeds for the ODEWorld planner, the behaviour-cloning head and the scri
 expert. With ``prepare`` a missing folder is made first by the project's own commands,
 the same for every task (nothing task-specific): ``collect`` expert demonstrations,
 ``train`` the world model, ``train-idm`` the planner's head and the baseline's.
+
+Two recipes (``--recipe``): ``clean``, the expert's own demonstrations and plain training;
+``robust``, the Panda tasks' recipe that the README's robustness tables for Meta-World were
+measured with: the clean demonstrations, as many again with noise on the executed targets
+(DART) and half as many recovering from a shove, merged; the world model with a 1 cm std
+floor, L_v in dz/dτ and observation noise; both heads four-member ensembles trained 16000
+steps on noisy copies of every frame, the planner's with the plan hidden on half the samples.
 """
 
 from __future__ import annotations
@@ -15,50 +22,136 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from sims.exceptions import MissingCheckpointError
+from sims.exceptions import MissingCheckpointError, SimConfigError
 from sims.registry import suite_tasks
+
+RECIPES = ("clean", "robust")
+# the robust recipe's observation noise, by kind of quantity (rad, m; as `bench robust`'s noise)
+ROBUST_NOISE = {"joint_states": 0.005, "gripper_states": 0.0005, "ee_pos": 0.003, "object_state": 0.003}
+ROBUST_TARGET_NOISE = 0.01  # [m or rad] DART noise on the executed targets
+ROBUST_HEAD_STEPS = 16000
 
 
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
     world_steps: int | None = None, head_steps: int | None = None, target_noise: float = 0.0,
+    recipe: str = "clean",
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
-    (state observations; stages already done are skipped, so an interrupted run resumes)."""
+    (state observations; stages already done are skipped, so an interrupted run resumes).
+    ``recipe`` 'robust' collects and trains as the module docstring says (``target_noise``
+    is then its own, 1 cm); the manifest lists the steps either way."""
+    if recipe not in RECIPES:
+        raise SimConfigError(f"recipe must be one of {RECIPES}, got {recipe!r}")
+    folder.mkdir(parents=True, exist_ok=True)
+    if recipe == "robust":
+        data, collected = robust_demos(task, folder, demos, progress)
+    else:
+        from sims.runs import collect
+
+        data = folder / "demos.hdf5"
+        collect(task, demos, data, image_size=0, progress=progress, target_noise=target_noise)
+        noisy = f" --target-noise {target_noise:g}" if target_noise else ""
+        collected = [f"odeplan collect --task {task} --episodes {demos} --seed 0{noisy} --out {data}"]
+    return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps, recipe, collected)
+
+
+def robust_demos(task: str, folder: Path, demos: int, progress: bool) -> tuple[Path, list[str]]:
+    """``folder/demos.hdf5``: ``demos`` clean expert demonstrations (seeds from 0), ``demos``
+    with DART noise on the executed targets (seeds from 10000) and ``demos // 2`` (at least
+    one) in which the arm is shoved and the expert recovers (seeds from 10000 + ``demos``),
+    merged; each part is kept, so an interrupted run resumes. Also the commands that make them."""
+    from odeplan.episode_writer import merge_files
     from sims.runs import collect
 
     data = folder / "demos.hdf5"
-    folder.mkdir(parents=True, exist_ok=True)
-    collect(task, demos, data, image_size=0, progress=progress, target_noise=target_noise)
-    return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps)
+    parts = [folder / "clean.hdf5", folder / "dart.hdf5", folder / "shove.hdf5"]
+    plan: list[tuple[Path, int, int, dict[str, Any], str]] = [  # file, episodes, first seed, collect's options
+        (parts[0], demos, 0, {}, ""),
+        (parts[1], demos, 10000, {"target_noise": ROBUST_TARGET_NOISE}, f" --target-noise {ROBUST_TARGET_NOISE:g}"),
+        (parts[2], max(1, demos // 2), 10000 + demos, {"disturbances": "shove"}, " --disturbances shove"),
+    ]
+    commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{opts} --out {out}"
+                for out, n, seed, _, opts in plan]  # fmt: skip
+    commands.append(f"merge_files {data} {' '.join(str(p) for p in parts)}  (odeplan.episode_writer)")
+    if not data.exists():
+        for out, n, seed, kw, _ in plan:
+            collect(task, n, out, image_size=0, seed=seed, progress=progress, **kw)
+        merge_files(data, [str(p) for p in parts])
+    return data, commands
+
+
+def recipe_commands(
+    recipe: str, data: Path, folder: Path, size: str, lr: float, mode: str, noise: tuple[tuple[str, float], ...],
+    world_steps: int | None, head_steps: int | None,
+) -> list[str]:  # fmt: skip
+    """The ``odeplan train`` and ``train-idm`` commands that make the same models."""
+    world = f"odeplan train --data {data} --out {folder / 'wm'} --size {size} --lr {lr:g}"
+    world += f" --steps {world_steps}" if world_steps else ""
+    noisy = ",".join(f"{k}={v:g}" for k, v in noise)
+    if recipe == "robust":
+        world += f" --std-floor 0.01 --velocity-units tau --obs-noise {noisy}"
+    commands = [world]
+    for head in dict.fromkeys((mode, "bc")):
+        steps = head_steps or (ROBUST_HEAD_STEPS if recipe == "robust" else 4000)
+        line = f"odeplan train-idm --world {folder / 'wm' / 'checkpoint'} --data {data} --out {folder / f'idm_{head}'}"
+        line += f" --mode {head} --steps {steps}"
+        if recipe == "robust":
+            line += f" --obs-noise {noisy} --obs-noise-copies 4 --members 4"
+            line += " --plan-dropout 0.5" if head != "bc" else ""
+        commands.append(line)
+    return commands
+
+
+def _noise_for(data: Path) -> tuple[tuple[str, float], ...]:
+    """The robust recipe's observation noise on the keys ``data`` records with values (Pusher's
+    arm has no fingers: no noise on an empty key)."""
+    from odeplan.data import EpisodeReader
+
+    episode = EpisodeReader(data).episode(0)
+    return tuple((k, v) for k, v in ROBUST_NOISE.items() if k in episode.obs and episode.obs[k].size)
 
 
 def train_checkpoint(
     folder: Path, data: Path, size: str, lr: float, mode: str, progress: bool,
-    world_steps: int | None = None, head_steps: int | None = None,
+    world_steps: int | None = None, head_steps: int | None = None, recipe: str = "clean",
+    collected: list[str] | None = None,
 ) -> Path:  # fmt: skip
-    """World model and heads on ``data`` into ``folder`` (skipping what exists); ``folder/ck``."""
+    """World model and heads on ``data`` into ``folder`` (skipping what exists), trained as
+    ``recipe`` says (module docstring); ``folder/ck``, whose manifest lists the commands that
+    made it (``collected``: those that made ``data``)."""
     from odeplan.checkpoint import source_commit
     from odeplan.idm import IDMConfig, IDMTrainConfig
     from odeplan.idm_training import train_idm
     from odeplan.train import train_world_model
     from odeplan.world import ODEWorld
 
+    robust = recipe == "robust"
+    noise = _noise_for(data) if robust else ()
     world_dir = folder / "wm" / "checkpoint"
     if not world_dir.exists():
-        train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress)
+        extra: dict[str, Any] = {"std_floor": 0.01, "velocity_units": "tau", "obs_noise": noise} if robust else {}
+        train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress, **extra)
     for head in dict.fromkeys((mode, "bc")):
         out = folder / f"idm_{head}"
         if not (out / "checkpoint").exists():
-            train = IDMTrainConfig(steps=head_steps) if head_steps else IDMTrainConfig()
-            train_idm(ODEWorld.load(world_dir), world_dir, data, out, IDMConfig(mode=head), train, progress)
+            steps = head_steps or (ROBUST_HEAD_STEPS if robust else IDMTrainConfig.steps)
+            train = IDMTrainConfig(steps=steps)
+            config = IDMConfig(mode=head)
+            if robust:
+                dropout = 0.5 if head != "bc" else 0.0
+                train = IDMTrainConfig(steps=steps, obs_noise=noise, obs_noise_copies=4, plan_dropout=dropout)
+                config = IDMConfig(mode=head, members=4)
+            train_idm(ODEWorld.load(world_dir), world_dir, data, out, config, train, progress)
     ck = folder / "ck"
     for src, dst in [(folder / "wm", "world"), (folder / f"idm_{mode}", f"idm-{mode}"), (folder / "idm_bc", "bc")]:
         (ck / dst).mkdir(parents=True, exist_ok=True)
         for name in ("config.json", "model.safetensors"):
             shutil.copyfile(src / "checkpoint" / name, ck / dst / name)
+    commands = recipe_commands(recipe, data, folder, size, lr, mode, noise, world_steps, head_steps)
     manifest = {
         "data": str(data), "size": size, "lr": lr, "mode": mode, "world_steps": world_steps, "head_steps": head_steps,
+        "recipe": recipe, "commands": [*(collected or []), *commands],
         "made_by": "odeplan bench suite --prepare (sims.bench.suite.train_checkpoint)", "commit": source_commit(),
     }  # fmt: skip
     (ck / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
@@ -69,10 +162,11 @@ def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
     world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
-    target_noise: float = 0.0, envs: int = 1,
+    target_noise: float = 0.0, envs: int = 1, recipe: str = "clean",
 ) -> dict[str, Any]:  # fmt: skip
     """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means;
-    ``envs`` > 1 runs each policy's episodes in that many worker processes (``sims.core.vector``).
+    ``envs`` > 1 runs each policy's episodes in that many worker processes (``sims.core.vector``);
+    ``recipe``: how ``prepare_size`` makes a missing checkpoint (``prepare``).
 
     ``multitask``: also one world model and heads trained on every task's demonstrations
     together (``<root>/multitask``), each task told apart only by its goal observation,
@@ -83,12 +177,14 @@ def bench_suite(
     root = Path(root)
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
     if prepare_size is not None:
-        result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise}
+        result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise,
+                             "recipe": recipe}  # fmt: skip
     for task in suite_tasks(suite, tasks):
         folder = root / task.split(":")[-1]
         ck = folder / "ck"
         if prepare_size is not None:
-            ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise)
+            ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise,
+                         recipe)  # fmt: skip
         if not (ck / "world").exists():
             raise MissingCheckpointError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}
@@ -115,7 +211,8 @@ def bench_suite(
             if missing:
                 raise MissingCheckpointError(f"multitask needs every task's demonstrations; missing {missing}")
             merge_files(data, sources)
-        ck = train_checkpoint(folder, data, prepare_size or "default", lr, mode, progress, world_steps, head_steps)
+        ck = train_checkpoint(folder, data, prepare_size or "default", lr, mode, progress, world_steps, head_steps,
+                              recipe)  # fmt: skip
         for task in names:
             for policy in ("planner", "bc"):
                 r = run(task, policy, episodes, seed, ck, mode, progress=progress, envs=envs)

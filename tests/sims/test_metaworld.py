@@ -11,7 +11,7 @@ pytest.importorskip("metaworld")  # in the dev and metaworld extras: CI has it
 
 from sims.core.frame_env import FrameLoop
 from sims.core.loop import run_episode
-from sims.exceptions import EpisodeFileError, InvalidActionError, UnknownTaskError
+from sims.exceptions import EpisodeFileError, InvalidActionError, SimConfigError, UnknownTaskError
 from sims.metaworld.mocap import ACTION_LAYOUT, TARGET_STEPS, MetaWorldEnv, metaworld_name, task_names
 
 
@@ -164,6 +164,43 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
     assert len(merged) == 6 and merged.env_args["tasks"] == ["metaworld:reach-v3", "metaworld:button-press-v3"]
     with pytest.raises(FileNotFoundError, match="pass --prepare"):
         bench_suite("metaworld", "push-v3", tmp_path, episodes=1, progress=False)
+
+
+def test_the_robust_recipe_makes_what_its_manifest_says(tmp_path):
+    """``--recipe robust`` at a tiny size: clean, DART and shove demonstrations merged (seeds 0
+    up, 10000 up), the world model with the 1 cm floor, L_v in dz/dτ and observation noise,
+    both heads 4-member ensembles on noisy copies, the plan hidden on half the planner's
+    samples; every command its manifest lists is one the command line takes."""
+    import shlex
+
+    from odeplan.cli.parser import build_parser
+    from odeplan.data import EpisodeReader
+    from sims.bench.suite import bench_suite
+
+    result = bench_suite("metaworld", "reach-v3", tmp_path, episodes=1, mode="velocity", prepare_size="ci",
+                         demos=2, progress=False, world_steps=10, head_steps=20, recipe="robust")  # fmt: skip
+    assert result["prepare"]["recipe"] == "robust" and result["tasks"]["metaworld:reach-v3"]["expert"] == 1.0
+    folder = tmp_path / "reach-v3"
+    seeds = [e.seed for e in EpisodeReader(folder / "demos.hdf5").episodes()]
+    assert len(seeds) == 5 and seeds[:2] == [0, 1] and min(seeds[2:]) >= 10000  # 2 clean, 2 DART, 1 shoved
+    assert EpisodeReader(folder / "dart.hdf5").env_args["target_noise"] == 0.01
+    world = json.loads((folder / "ck" / "world" / "config.json").read_text())
+    assert world["loss"]["velocity_units"] == "tau" and min(world["backbone"]["std"]) >= 0.01 - 1e-9
+    for head, dropout in (("idm-velocity", 0.5), ("bc", 0.0)):
+        config = json.loads((folder / "ck" / head / "config.json").read_text())
+        assert config["idm"]["members"] == 4 and config["idm"]["mode"] == head.replace("idm-", ""), head
+        assert config["train"]["plan_dropout"] == dropout and config["train"]["obs_noise_copies"] == 4, head
+        assert dict(config["train"]["obs_noise"]) == {"joint_states": 0.005, "gripper_states": 0.0005,
+                                                       "ee_pos": 0.003, "object_state": 0.003}  # fmt: skip
+    manifest = json.loads((folder / "ck" / "manifest.json").read_text())
+    assert manifest["recipe"] == "robust"
+    commands = [c for c in manifest["commands"] if c.startswith("odeplan ")]
+    assert [c.split()[1] for c in commands] == ["collect"] * 3 + ["train", "train-idm", "train-idm"]
+    parser = build_parser()
+    for command in commands:
+        parser.parse_args(shlex.split(command)[1:])  # exits (SystemExit) on an option the CLI lacks
+    with pytest.raises(SimConfigError, match="recipe must be one of"):
+        bench_suite("metaworld", "reach-v3", tmp_path / "x", prepare_size="ci", recipe="dirty", progress=False)
 
 
 def test_merging_files_of_other_layouts_is_refused(tmp_path):
