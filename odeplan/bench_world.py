@@ -172,9 +172,9 @@ def training_summary(log: Path) -> dict[str, float]:
 def score_world(world: ODEWorld, split: Split, backbone: Any, sparse: bool = False) -> dict[str, float]:
     """Every held-out figure of one model on one split (for the every-third-frame model:
     the interpolation test only)."""
-    if sparse:
-        return interpolation_errors(world, split.episodes, split.frames)
     groups = backbone.groups() if hasattr(backbone, "groups") else None
+    if sparse:
+        return interpolation_errors(world, split.episodes, split.frames, groups=groups)
     scores = prediction_errors(world, split.episodes, split.stamps, groups=groups)
     scores["dyn_recon_mse"] = reconstruction_error(world, split.episodes)
     scores.update(drift_profile(world, split.episodes, split.stamps))
@@ -335,6 +335,8 @@ def targets(test: dict[str, Any]) -> list[dict[str, Any]]:
     if sparse:
         scores["linear interpolation"] = {"interp_mse": sparse.get("linear_interp_mse")}
         checks.append(_beats(scores, EVERY_THIRD, "linear interpolation", "interp_mse"))
+        # the model's paths pinned to both observed frames (``interpolation_errors``)
+        checks.append(_beats(scores, EVERY_THIRD, "linear interpolation", "interp_bridge_mse", "interp_mse"))
     for choice in (name for name in CHOICES if name in test):  # a training change against today's default
         checks += [_beats(scores, choice, "odeworld", f"model_{k}") for k in (16, 64)]
         checks += [_beats(scores, choice, "consistency_latent", f"model_{k}") for k in (16, 64)]

@@ -271,14 +271,22 @@ def backward_error(
 
 
 def interpolation_errors(
-    world: ODEWorld, episodes: list[np.ndarray], frames: list[np.ndarray] | None = None, seed: int = 0
-) -> dict[str, float]:
+    world: ODEWorld, episodes: list[np.ndarray], frames: list[np.ndarray] | None = None, seed: int = 0,
+    groups: dict[str, slice] | None = None,
+) -> dict[str, float]:  # fmt: skip
     """A model trained on every third frame, scored on the two skipped frames between
     observed frames a and a + 3 (in original frames), every method given the same frames:
     the model predicts forward from a and backward from a + 3 and blends the two by
-    nearness (``interp``), linear interpolation blends a and a + 3 (``linear_interp``).
-    Besides, from a alone: the model forward (``interp_forward``) and holding a
-    (``hold_interp``). With the recorded ``frames``, the decoded predictions in PSNR too."""
+    nearness (``interp``); linear interpolation blends a and a + 3 (``linear_interp``).
+    ``interp_bridge``: each of the model's two paths pinned to both observed frames, the
+    path's miss at each end (s_a − path(a), s_{a+3} − path(a + 3)) removed in proportion to
+    nearness, and the two pinned paths averaged: linear interpolation plus the model's own
+    bend between the frames, so that what the model adds is only what it knows of the
+    motion's shape. Besides, from a alone: the model forward (``interp_forward``) and
+    holding a (``hold_interp``). With the recorded ``frames``, the decoded predictions in
+    PSNR too (``interp``). ``groups``: every error also per group of state dimensions
+    (``<name>_mse/<group>``): a gripper that opens or closes between a and a + 3 switches at a
+    time neither frame tells, and its error can outweigh every other group's."""
     from odeplan.backbones.conv import psnr
 
     rng = np.random.default_rng(seed)
@@ -290,19 +298,26 @@ def interpolation_errors(
             continue
         anchors = 3 * rng.integers(0, (t - 4) // 3, 8)
         goal = torch.from_numpy(np.repeat(states[-1:], len(anchors), axis=0))
-        grid = torch.tensor([0.0, fine_tau, 2 * fine_tau])
+        grid = torch.tensor([0.0, fine_tau, 2 * fine_tau, 3 * fine_tau])
         forward = world.predict(torch.from_numpy(states[anchors]), goal, grid).numpy()
         backward = world.predict(torch.from_numpy(states[anchors + 3]), goal, -grid).numpy()
+        start, end = states[anchors], states[anchors + 3]
         for k in (1, 2):
             w = k / 3
+            pinned_forward = forward[k] + (1 - w) * (start - forward[0]) + w * (end - forward[3])
+            pinned_backward = backward[3 - k] + (1 - w) * (start - backward[3]) + w * (end - backward[0])
             guesses = {
                 "interp": (1 - w) * forward[k] + w * backward[3 - k],
+                "interp_bridge": 0.5 * (pinned_forward + pinned_backward),
+                "interp_bridge_forward": pinned_forward,
                 "linear_interp": (1 - w) * states[anchors] + w * states[anchors + 3],
                 "interp_forward": forward[k],
                 "hold_interp": states[anchors],
             }
             for name, guess in guesses.items():
                 acc.setdefault(f"{name}_mse", []).extend(_sq_error(guess, states[anchors + k]))
+                for group, dims in (groups or {}).items():
+                    acc.setdefault(f"{name}_mse/{group}", []).extend(_sq_error(guess, states[anchors + k], dims))
             if frames is not None:
                 real = frames[i].astype(np.float64)
                 lerp = (1 - w) * real[anchors] + w * real[anchors + 3]

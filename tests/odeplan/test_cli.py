@@ -177,6 +177,9 @@ def test_bench_world_model_scores_every_variant_in_pixels_with_a_conv_backbone(t
     sparse = result["test"][bench_world.EVERY_THIRD]
     for key in ("interp_psnr", "linear_interp_psnr"):
         assert 0 < sparse[key]["mean"] < 100, key
+    assert sparse["interp_bridge_mse"]["mean"] >= 0  # the pinned paths, checked against linear interpolation too
+    assert {c["metric"] for c in result["targets"] if c["better"] == bench_world.EVERY_THIRD} == {
+        "interp_mse", "interp_bridge_mse"}  # fmt: skip
     for key in ("ae_psnr", "copy_psnr_16", "goal_psnr_16", "backward_psnr_16"):
         assert 0 < result["test"]["odeworld"][key]["mean"] < 100, key
     assert {c["worse"] for c in result["targets"]} >= {"discrete", "consistency", "goal baseline", "no_decoupling"}

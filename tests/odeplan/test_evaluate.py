@@ -86,6 +86,39 @@ def test_interpolators_get_the_same_two_frames(monkeypatch):
     np.testing.assert_allclose(errors["hold_interp_mse"], (1.25 + 5.0) / 2 / 2)  # k = 1, 2 on both features
 
 
+def test_the_pinned_paths_keep_the_models_bend_and_drop_its_misses(monkeypatch):
+    """A motion that bends (x = t², in frames) and a model that knows the bend but starts off
+    by a constant and drifts at a constant rate: its paths alone miss the skipped frames, linear
+    interpolation misses the bend (by 2 at both skipped frames), the paths pinned to the two
+    observed frames are exact; a model whose paths are straight lines gives linear
+    interpolation back."""
+    t = np.arange(30, dtype=np.float32)
+    episodes = [np.stack([t**2, t], axis=-1)[:, None, :] for _ in range(2)]
+    world = small_world(frame_tau=3 * FRAME_S / HORIZON_S)
+    fine_tau = FRAME_S / HORIZON_S
+
+    def bent(s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        k = (taus / fine_tau).view(-1, 1, 1, 1)
+        x0, t0 = s_0[..., 0:1], s_0[..., 1:2]
+        x = x0 + (2 * t0 * k + k**2) + 3.0 + 0.5 * k  # (t0 + k)² − t0², offset by 3, drifting 0.5 a frame
+        return torch.cat([x.expand(-1, *x0.shape), (t0 + k).expand(-1, *t0.shape)], dim=-1)
+
+    monkeypatch.setattr(world, "predict", bent)
+    errors = interpolation_errors(world, episodes, groups={"x": slice(0, 1), "t": slice(1, 2)})
+    np.testing.assert_allclose(errors["linear_interp_mse"], 2.0**2 / 2)  # the bend, on one of two features
+    np.testing.assert_allclose([errors["linear_interp_mse/x"], errors["linear_interp_mse/t"]], [4.0, 0.0])
+    assert errors["interp_forward_mse"] > 1.0 and errors["interp_mse"] > 1.0
+    assert errors["interp_bridge_mse"] < 1e-6 and errors["interp_bridge_forward_mse"] < 1e-6
+
+    def straight(s_0: torch.Tensor, goal: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        k = (taus / fine_tau).view(-1, 1, 1, 1)
+        return s_0.unsqueeze(0) + k * torch.tensor([5.0, -2.0])
+
+    monkeypatch.setattr(world, "predict", straight)
+    errors = interpolation_errors(world, episodes)
+    np.testing.assert_allclose(errors["interp_bridge_mse"], errors["linear_interp_mse"], rtol=1e-5)
+
+
 def test_backward_prediction_steps_by_0_05_and_lands_on_the_frame(monkeypatch):
     episodes, stamps = ramp_episodes(n=1, t=40)
     world = small_world()
