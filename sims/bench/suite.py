@@ -29,7 +29,11 @@ RECIPES = ("clean", "robust")
 # the robust recipe's observation noise, by kind of quantity (rad, m; as `bench robust`'s noise)
 ROBUST_NOISE = {"joint_states": 0.005, "gripper_states": 0.0005, "ee_pos": 0.003, "object_state": 0.003}
 ROBUST_TARGET_NOISE = 0.01  # [m or rad] DART noise on the executed targets
+ROBUST_STD_FLOOR = 0.01  # [m or rad] the world model's normalisation floor
 ROBUST_HEAD_STEPS = 16000
+ROBUST_NOISE_COPIES = 4  # noisy copies of every frame for the heads
+ROBUST_MEMBERS = 4  # MLPs per head, their targets averaged
+ROBUST_PLAN_DROPOUT = 0.5  # share of the planner head's samples with the plan hidden
 
 
 def prepare(
@@ -86,19 +90,21 @@ def recipe_commands(
     world_steps: int | None, head_steps: int | None,
 ) -> list[str]:  # fmt: skip
     """The ``odeplan train`` and ``train-idm`` commands that make the same models."""
+    from odeplan.idm import IDMTrainConfig
+
     world = f"odeplan train --data {data} --out {folder / 'wm'} --size {size} --lr {lr:g}"
     world += f" --steps {world_steps}" if world_steps else ""
     noisy = ",".join(f"{k}={v:g}" for k, v in noise)
     if recipe == "robust":
-        world += f" --std-floor 0.01 --velocity-units tau --obs-noise {noisy}"
+        world += f" --std-floor {ROBUST_STD_FLOOR:g} --velocity-units tau --obs-noise {noisy}"
     commands = [world]
     for head in dict.fromkeys((mode, "bc")):
-        steps = head_steps or (ROBUST_HEAD_STEPS if recipe == "robust" else 4000)
+        steps = head_steps or (ROBUST_HEAD_STEPS if recipe == "robust" else IDMTrainConfig.steps)
         line = f"odeplan train-idm --world {folder / 'wm' / 'checkpoint'} --data {data} --out {folder / f'idm_{head}'}"
         line += f" --mode {head} --steps {steps}"
         if recipe == "robust":
-            line += f" --obs-noise {noisy} --obs-noise-copies 4 --members 4"
-            line += " --plan-dropout 0.5" if head != "bc" else ""
+            line += f" --obs-noise {noisy} --obs-noise-copies {ROBUST_NOISE_COPIES} --members {ROBUST_MEMBERS}"
+            line += f" --plan-dropout {ROBUST_PLAN_DROPOUT:g}" if head != "bc" else ""
         commands.append(line)
     return commands
 
@@ -130,7 +136,9 @@ def train_checkpoint(
     noise = _noise_for(data) if robust else ()
     world_dir = folder / "wm" / "checkpoint"
     if not world_dir.exists():
-        extra: dict[str, Any] = {"std_floor": 0.01, "velocity_units": "tau", "obs_noise": noise} if robust else {}
+        extra: dict[str, Any] = {}
+        if robust:
+            extra = {"std_floor": ROBUST_STD_FLOOR, "velocity_units": "tau", "obs_noise": noise}
         train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress, **extra)
     for head in dict.fromkeys((mode, "bc")):
         out = folder / f"idm_{head}"
@@ -139,9 +147,10 @@ def train_checkpoint(
             train = IDMTrainConfig(steps=steps)
             config = IDMConfig(mode=head)
             if robust:
-                dropout = 0.5 if head != "bc" else 0.0
-                train = IDMTrainConfig(steps=steps, obs_noise=noise, obs_noise_copies=4, plan_dropout=dropout)
-                config = IDMConfig(mode=head, members=4)
+                dropout = ROBUST_PLAN_DROPOUT if head != "bc" else 0.0
+                train = IDMTrainConfig(steps=steps, obs_noise=noise, obs_noise_copies=ROBUST_NOISE_COPIES,
+                                       plan_dropout=dropout)  # fmt: skip
+                config = IDMConfig(mode=head, members=ROBUST_MEMBERS)
             train_idm(ODEWorld.load(world_dir), world_dir, data, out, config, train, progress)
     ck = folder / "ck"
     for src, dst in [(folder / "wm", "world"), (folder / f"idm_{mode}", f"idm-{mode}"), (folder / "idm_bc", "bc")]:
