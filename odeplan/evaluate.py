@@ -310,9 +310,9 @@ def interpolation_errors(
                 "interp": (1 - w) * forward[k] + w * backward[3 - k],
                 "interp_bridge": 0.5 * (pinned_forward + pinned_backward),
                 "interp_bridge_forward": pinned_forward,
-                "linear_interp": (1 - w) * states[anchors] + w * states[anchors + 3],
+                "linear_interp": (1 - w) * start + w * end,
                 "interp_forward": forward[k],
-                "hold_interp": states[anchors],
+                "hold_interp": start,
             }
             for name, guess in guesses.items():
                 acc.setdefault(f"{name}_mse", []).extend(_sq_error(guess, states[anchors + k]))

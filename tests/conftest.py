@@ -38,7 +38,8 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """``pytest -n auto``: one worker per core this process may use, at most ``MAX_WORKERS``
     (several tests start worker processes of their own: the vectorised loop, two-process
     training)."""
-    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, cores))
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
