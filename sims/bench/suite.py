@@ -54,10 +54,22 @@ def prepare(
         from sims.runs import collect
 
         data = folder / "demos.hdf5"
-        collect(task, demos, data, image_size=0, progress=progress, target_noise=target_noise)
-        noisy = f" --target-noise {target_noise:g}" if target_noise else ""
-        collected = [f"odeplan collect --task {task} --episodes {demos} --seed 0{noisy} --out {data}"]
+        kw: dict[str, Any] = {"target_noise": target_noise} if target_noise else {}
+        collect(task, demos, data, image_size=0, progress=progress, **kw)
+        collected = [f"odeplan collect --task {task} --episodes {demos} --seed 0{options(kw)} --out {data}"]
     return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps, recipe, collected)
+
+
+def options(kw: dict[str, Any]) -> str:
+    """Keyword arguments as the command line's options: ``obs_noise=(("ee_pos", 0.003),)`` is
+    `` --obs-noise ee_pos=0.003`` (the manifest's commands, from the values that ran)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, tuple):
+            return ",".join(f"{k}={x:g}" for k, x in v)
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    return "".join(f" --{k.replace('_', '-')} {value(v)}" for k, v in kw.items())
 
 
 def robust_demos(task: str, folder: Path, demos: int, progress: bool) -> tuple[Path, list[str]]:
@@ -70,43 +82,19 @@ def robust_demos(task: str, folder: Path, demos: int, progress: bool) -> tuple[P
 
     data = folder / "demos.hdf5"
     parts = [folder / "clean.hdf5", folder / "dart.hdf5", folder / "shove.hdf5"]
-    plan: list[tuple[Path, int, int, dict[str, Any], str]] = [  # file, episodes, first seed, collect's options
-        (parts[0], demos, 0, {}, ""),
-        (parts[1], demos, 10000, {"target_noise": ROBUST_TARGET_NOISE}, f" --target-noise {ROBUST_TARGET_NOISE:g}"),
-        (parts[2], max(1, demos // 2), 10000 + demos, {"disturbances": "shove"}, " --disturbances shove"),
+    plan: list[tuple[Path, int, int, dict[str, Any]]] = [  # file, episodes, first seed, collect's options
+        (parts[0], demos, 0, {}),
+        (parts[1], demos, 10000, {"target_noise": ROBUST_TARGET_NOISE}),
+        (parts[2], max(1, demos // 2), 10000 + demos, {"disturbances": "shove"}),
     ]
-    commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{opts} --out {out}"
-                for out, n, seed, _, opts in plan]  # fmt: skip
+    commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{options(kw)} --out {out}"
+                for out, n, seed, kw in plan]  # fmt: skip
     commands.append(f"merge_files {data} {' '.join(str(p) for p in parts)}  (odeplan.episode_writer)")
     if not data.exists():
-        for out, n, seed, kw, _ in plan:
+        for out, n, seed, kw in plan:
             collect(task, n, out, image_size=0, seed=seed, progress=progress, **kw)
         merge_files(data, [str(p) for p in parts])
     return data, commands
-
-
-def recipe_commands(
-    recipe: str, data: Path, folder: Path, size: str, lr: float, mode: str, noise: tuple[tuple[str, float], ...],
-    world_steps: int | None, head_steps: int | None,
-) -> list[str]:  # fmt: skip
-    """The ``odeplan train`` and ``train-idm`` commands that make the same models."""
-    from odeplan.idm import IDMTrainConfig
-
-    world = f"odeplan train --data {data} --out {folder / 'wm'} --size {size} --lr {lr:g}"
-    world += f" --steps {world_steps}" if world_steps else ""
-    noisy = ",".join(f"{k}={v:g}" for k, v in noise)
-    if recipe == "robust":
-        world += f" --std-floor {ROBUST_STD_FLOOR:g} --velocity-units tau --obs-noise {noisy}"
-    commands = [world]
-    for head in dict.fromkeys((mode, "bc")):
-        steps = head_steps or (ROBUST_HEAD_STEPS if recipe == "robust" else IDMTrainConfig.steps)
-        line = f"odeplan train-idm --world {folder / 'wm' / 'checkpoint'} --data {data} --out {folder / f'idm_{head}'}"
-        line += f" --mode {head} --steps {steps}"
-        if recipe == "robust":
-            line += f" --obs-noise {noisy} --obs-noise-copies {ROBUST_NOISE_COPIES} --members {ROBUST_MEMBERS}"
-            line += f" --plan-dropout {ROBUST_PLAN_DROPOUT:g}" if head != "bc" else ""
-        commands.append(line)
-    return commands
 
 
 def _noise_for(data: Path) -> tuple[tuple[str, float], ...]:
@@ -118,46 +106,62 @@ def _noise_for(data: Path) -> tuple[tuple[str, float], ...]:
     return tuple((k, v) for k, v in ROBUST_NOISE.items() if k in episode.obs and episode.obs[k].size)
 
 
+def recipe_settings(
+    recipe: str, data: Path, mode: str, world_steps: int | None, head_steps: int | None
+) -> tuple[dict[str, Any], dict[str, tuple[dict[str, Any], dict[str, Any]]]]:
+    """What ``recipe`` sets beyond the size and lr: ``train_world_model``'s keywords, and per
+    head (the planner's ``mode`` and 'bc') those of ``IDMTrainConfig`` and of ``IDMConfig``
+    besides the mode; each keyword is also the command line's option of that name."""
+    from odeplan.idm import IDMTrainConfig
+
+    robust = recipe == "robust"
+    noise = _noise_for(data) if robust else ()
+    world: dict[str, Any] = {"steps": world_steps} if world_steps else {}
+    if robust:
+        world.update(std_floor=ROBUST_STD_FLOOR, velocity_units="tau", obs_noise=noise)
+    heads = {}
+    for head in dict.fromkeys((mode, "bc")):
+        train: dict[str, Any] = {"steps": head_steps or (ROBUST_HEAD_STEPS if robust else IDMTrainConfig.steps)}
+        config: dict[str, Any] = {}
+        if robust:
+            train.update(obs_noise=noise, obs_noise_copies=ROBUST_NOISE_COPIES)
+            train.update({"plan_dropout": ROBUST_PLAN_DROPOUT} if head != "bc" else {})
+            config["members"] = ROBUST_MEMBERS
+        heads[head] = (train, config)
+    return world, heads
+
+
 def train_checkpoint(
     folder: Path, data: Path, size: str, lr: float, mode: str, progress: bool,
     world_steps: int | None = None, head_steps: int | None = None, recipe: str = "clean",
     collected: list[str] | None = None,
 ) -> Path:  # fmt: skip
     """World model and heads on ``data`` into ``folder`` (skipping what exists), trained as
-    ``recipe`` says (module docstring); ``folder/ck``, whose manifest lists the commands that
-    made it (``collected``: those that made ``data``)."""
+    ``recipe`` says (``recipe_settings``); ``folder/ck``, whose manifest lists the commands
+    that made it (``collected``: those that made ``data``)."""
     from odeplan.checkpoint import source_commit
     from odeplan.idm import IDMConfig, IDMTrainConfig
     from odeplan.idm_training import train_idm
     from odeplan.train import train_world_model
     from odeplan.world import ODEWorld
 
-    robust = recipe == "robust"
-    noise = _noise_for(data) if robust else ()
+    world_kw, heads = recipe_settings(recipe, data, mode, world_steps, head_steps)
     world_dir = folder / "wm" / "checkpoint"
+    commands = [f"odeplan train --data {data} --out {folder / 'wm'} --size {size} --lr {lr:g}{options(world_kw)}"]
     if not world_dir.exists():
-        extra: dict[str, Any] = {}
-        if robust:
-            extra = {"std_floor": ROBUST_STD_FLOOR, "velocity_units": "tau", "obs_noise": noise}
-        train_world_model(data, folder / "wm", size=size, steps=world_steps, lr=lr, progress=progress, **extra)
-    for head in dict.fromkeys((mode, "bc")):
+        train_world_model(data, folder / "wm", size=size, lr=lr, progress=progress, **world_kw)
+    for head, (train_kw, config_kw) in heads.items():
         out = folder / f"idm_{head}"
+        commands.append(f"odeplan train-idm --world {world_dir} --data {data} --out {out} --mode {head}"
+                        f"{options({**train_kw, **config_kw})}")  # fmt: skip
         if not (out / "checkpoint").exists():
-            steps = head_steps or (ROBUST_HEAD_STEPS if robust else IDMTrainConfig.steps)
-            train = IDMTrainConfig(steps=steps)
-            config = IDMConfig(mode=head)
-            if robust:
-                dropout = ROBUST_PLAN_DROPOUT if head != "bc" else 0.0
-                train = IDMTrainConfig(steps=steps, obs_noise=noise, obs_noise_copies=ROBUST_NOISE_COPIES,
-                                       plan_dropout=dropout)  # fmt: skip
-                config = IDMConfig(mode=head, members=ROBUST_MEMBERS)
-            train_idm(ODEWorld.load(world_dir), world_dir, data, out, config, train, progress)
+            config = IDMConfig(mode=head, **config_kw)
+            train_idm(ODEWorld.load(world_dir), world_dir, data, out, config, IDMTrainConfig(**train_kw), progress)
     ck = folder / "ck"
     for src, dst in [(folder / "wm", "world"), (folder / f"idm_{mode}", f"idm-{mode}"), (folder / "idm_bc", "bc")]:
         (ck / dst).mkdir(parents=True, exist_ok=True)
         for name in ("config.json", "model.safetensors"):
             shutil.copyfile(src / "checkpoint" / name, ck / dst / name)
-    commands = recipe_commands(recipe, data, folder, size, lr, mode, noise, world_steps, head_steps)
     manifest = {
         "data": str(data), "size": size, "lr": lr, "mode": mode, "world_steps": world_steps, "head_steps": head_steps,
         "recipe": recipe, "commands": [*(collected or []), *commands],
