@@ -6,6 +6,12 @@ wall, frictionless as every contact here is, lets the object slide off it), and 
 it there a fixed depth into the contact. Depth matters: the object is nearly massless
 and its contacts are soft, so it moves at a speed set by how far the fork presses into
 it (about 6–8 cm/s at 3.5 cm), and a fork pushed faster passes through it.
+
+A push can run into the arm's reach: when the object is moved (or the line to the goal
+turns), the corner in use may need a pose past the joint ranges, and the fork, held at the
+nearest pose it reaches, rides up over the object and stalls. The expert then comes at the
+object again: it lifts the fork, swings over to the corner (or IK branch) that does reach,
+and comes down beside the object as at the start.
 """
 
 from __future__ import annotations
@@ -23,6 +29,12 @@ TRANSIT_FRAMES, DESCEND_FRAMES = 8, 5  # frames to swing over the object, to com
 HOLD_RADIUS = 0.03  # [m] the fork stops pressing once the object is this close to the goal
 MAX_TILT = 0.5  # [rad] pitch and roll of the fork allowed before the IK is penalised
 CORNERS = (1, -1)  # which prong (local y = ±offset) the object sits against
+REACH_COST = 1e-3  # IK cost (½ Σ residual²) past which the pushing pose counts as out of reach
+SWITCH_RATIO = 0.1  # a new approach is taken only if its IK cost is below this share of the old one
+LIFT_FRAMES = 3  # frames to lift the fork clear of the object before swinging to a new pose
+JUMP = 0.02  # [m] the object or the goal moved this far in one frame: it was moved, not pushed
+PATH_POINTS = 5  # pushing poses checked along the rest of a push
+STALL_FRAMES, STALL_GAIN = 10, 0.01  # a push stalls: under STALL_GAIN [m] nearer the goal in that many frames
 
 
 def _turn(v: np.ndarray, angle: float) -> np.ndarray:
@@ -40,7 +52,10 @@ class PusherExpert:
     The pose is solved by bounded least squares on the joint positions (position of the
     fork, the yaw of its prongs; pitch and roll up to ``MAX_TILT`` are free), warm-started
     from the last solution so that the arm stays on one IK branch; at reset the corner
-    (of the two) whose pose the arm reaches best is chosen from a few random starts."""
+    (of the two) whose pose the arm reaches best is chosen from a few random starts.
+    While pushing, once the pose is out of reach (IK cost over ``REACH_COST``) and another
+    corner or IK branch reaches it, the fork lifts ``LIFT`` and comes at the object again.
+    ``approaches`` counts the approaches of the episode (1 without a recovery)."""
 
     def __init__(self, model: mujoco.MjModel, arm: Arm) -> None:
         self.model = model
@@ -53,11 +68,15 @@ class PusherExpert:
         self.prong_offset = float(max(abs(model.geom_pos[g, 1]) for g in fork))
         obj = next(g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body("object").id)
         self.object_radius = float(model.geom_size[obj, 0])
+        self.rng = np.random.default_rng(0)  # restarts of the IK; reseeded by every reset
         self.reset_state(np.zeros(7), 0)
 
     def reset_state(self, q: np.ndarray, corner: int) -> None:
         self.q_start, self.q, self.q_above = q.copy(), q.copy(), q.copy()
         self.corner, self.phase, self.k, self.ik_cost = corner, "swing", 0, 0.0
+        self.approaches = 1
+        self.seen: np.ndarray | None = None  # object and goal xy at the last frame
+        self.to_goal: list[float] = []  # object to goal over the frames of this push [m]
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position and rotation matrix of the fork at joint positions ``q``."""
@@ -105,25 +124,69 @@ class PusherExpert:
         lateral = side * (self.prong_offset - reach)
         return obj - reach * prongs - lateral * _turn(prongs, np.pi / 2), prongs
 
-    def reset(self, obs: dict[str, np.ndarray], seed: int) -> None:
-        rng = np.random.default_rng(seed)
-        q = obs["joint_states"]
+    def path_cost(self, obs: dict[str, np.ndarray], corner: int, q: np.ndarray) -> float:
+        """Largest IK cost of the pushing poses along the rest of the push, warm-started from
+        ``q`` (the push keeps to one IK branch): the object at ``PATH_POINTS`` points from where it
+        is to where the push ends."""
+        state = obs["object_state"].copy()
+        obj, goal = state[:2].copy(), state[3:5]
+        line = goal - obj
+        stop = max(0.0, 1.0 - HOLD_RADIUS / max(float(np.linalg.norm(line)), 1e-9))
+        worst = 0.0
+        for s in np.linspace(0.0, stop, PATH_POINTS):
+            state[:2] = obj + s * line
+            q, cost = self.solve(*self.pose({"object_state": state}, PUSH_DEPTH, corner), float(state[2]), starts=[q])
+            worst = max(worst, cost)
+        return worst
+
+    def approach(
+        self, obs: dict[str, np.ndarray], starts: list[np.ndarray], whole_push: bool = False
+    ) -> tuple[float, int, np.ndarray]:
+        """(IK cost, corner, joint positions above the object) of the best way to come at it;
+        with ``whole_push`` the cost is the worst along the push that follows (``path_cost``)."""
         height = float(obs["object_state"][2])
-        starts = [q] + [rng.uniform(self.lo, self.hi) for _ in range(8)]
         options = []
         for corner in CORNERS:
             xy, axis = self.pose(obs, -APPROACH_GAP, corner)
             q_push, cost = self.solve(xy, axis, height, starts=starts)
+            if whole_push:
+                cost = max(cost, self.path_cost(obs, corner, q_push))
             options.append((cost, corner, q_push, xy, axis))
         cost, corner, q_push, xy, axis = min(options, key=lambda o: o[0])
+        return cost, corner, self.solve(xy, axis, height, LIFT, starts=[q_push])[0]
+
+    def reset(self, obs: dict[str, np.ndarray], seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        q = obs["joint_states"]
+        starts = [q] + [self.rng.uniform(self.lo, self.hi) for _ in range(8)]
+        cost, corner, q_above = self.approach(obs, starts)
         self.reset_state(q, corner)
-        self.ik_cost = cost
-        self.q_above = self.solve(xy, axis, height, LIFT, starts=[q_push])[0]
+        self.ik_cost, self.q_above = cost, q_above
+
+    def _come_again(self, obs: dict[str, np.ndarray], cost: float, whole_push: bool = False) -> bool:
+        """Out of reach at ``cost``: start a new approach if another corner or branch reaches."""
+        starts = [self.q] + [self.rng.uniform(self.lo, self.hi) for _ in range(8)]
+        new_cost, corner, q_above = self.approach(obs, starts, whole_push)
+        if new_cost > min(0.5 * REACH_COST, SWITCH_RATIO * cost):
+            return False  # nothing reaches it better: keep pressing as near as the arm gets
+        self.corner, self.q_above, self.ik_cost = corner, q_above, new_cost
+        self.phase, self.k, self.approaches = "lift", 0, self.approaches + 1
+        self.seen, self.to_goal = None, []
+        x, _ = self.forward(self.q)
+        self.lift_xy = x[:2]
+        return True
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Joint targets for this frame."""
         height = float(obs["object_state"][2])
         self.k += 1
+        if self.phase == "lift":  # straight up from where the fork is, then swing over
+            _, rot = self.forward(self.q)
+            lift = LIFT * min(1.0, self.k / LIFT_FRAMES)
+            self.q = self.solve(self.lift_xy, rot[:2, 0], height, lift)[0]
+            if self.k >= LIFT_FRAMES:
+                self.phase, self.k, self.q_start = "swing", 0, self.q.copy()
+            return self.q.copy()
         if self.phase == "swing":
             w = min(1.0, self.k / TRANSIT_FRAMES)
             self.q = (1 - w) * self.q_start + w * self.q_above
@@ -136,7 +199,19 @@ class PusherExpert:
             if lift == 0:
                 self.phase = "push"
             return self.q.copy()
-        near = np.linalg.norm(obs["object_state"][3:5] - obs["object_state"][:2]) < HOLD_RADIUS
+        seen = obs["object_state"][[0, 1, 3, 4]]
+        moved = self.seen is not None and float(np.abs(seen - self.seen).max()) > JUMP
+        self.seen = seen
+        self.to_goal.append(float(np.linalg.norm(seen[2:] - seen[:2])))
+        near = self.to_goal[-1] < HOLD_RADIUS
         self.phase = "hold" if near else "push"
-        self.q = self.solve(*self.pose(obs, -0.005 if near else PUSH_DEPTH), height)[0]
+        q, cost = self.solve(*self.pose(obs, -0.005 if near else PUSH_DEPTH), height)
+        if moved:  # the push starts over from here: will this corner reach along all of it?
+            whole = max(cost, self.path_cost(obs, self.corner, self.q))
+            if whole > REACH_COST and self._come_again(obs, whole, whole_push=True):
+                return self.act(obs)
+        stalled = len(self.to_goal) > STALL_FRAMES and self.to_goal[-STALL_FRAMES - 1] - self.to_goal[-1] < STALL_GAIN
+        if cost > REACH_COST and stalled and not near and self._come_again(obs, cost):
+            return self.act(obs)
+        self.q = q
         return self.q.copy()

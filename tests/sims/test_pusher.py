@@ -107,6 +107,31 @@ def test_a_seed_played_again_keeps_the_goal_its_expert_finds_and_the_same_start(
         pusher._goals.find = find
 
 
+@pytest.mark.parametrize("come_again", [True, False])
+def test_the_expert_comes_at_a_moved_object_again_with_the_corner_that_reaches_it(pusher, monkeypatch, come_again):
+    """Seed 1016 with its object moved 5 cm at 2.0 s: the corner in use would need joint 3
+    and the wrist past their ranges for the rest of the push, so its fork rides over the
+    object and the push stalls; lifting and coming down with the other corner finishes it."""
+    import sims.gym.pusher_expert as pusher_expert
+
+    if not come_again:
+        monkeypatch.setattr(pusher_expert, "REACH_COST", np.inf)
+    obs, _ = pusher.reset(1016)
+    for frame in range(EPISODE_FRAMES):
+        if frame == 40:
+            assert pusher.expert.phase == "push"
+            corner = pusher.expert.corner
+            pusher.displace_object(np.array([0.0395, 0.0306]))
+            obs = pusher.observe()
+        obs, _, _, _, info = pusher.step(pusher.expert.act(obs))
+    assert pusher.tracking().limit_violations == 0
+    if come_again:
+        assert pusher.expert.approaches == 2 and pusher.expert.corner == -corner
+        assert info["success"] and pusher.object_to_goal() < 0.03
+    else:  # the expert as it was: pressing on at the nearest pose it reaches
+        assert pusher.expert.approaches == 1 and pusher.object_to_goal() > 0.08
+
+
 @pytest.mark.slow
 def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
     from sims.core.drivers import ExpertDriver
