@@ -94,7 +94,7 @@ class PusherEnv:
         self.episode_return = 0.0
         self.tracked = TrackedStep(self.tracker)
         self.max_steps = EPISODE_FRAMES
-        self.expert = PusherExpert(self.model, self.arm)
+        self.expert = PusherExpert(self.model, self.arm, frame_s=FRAME_STEPS * self.dt)
         self._goals = GoalMemo(self._expert_goal)  # a seed played again keeps its goal
         self._obs = self.observe()
 

@@ -5,7 +5,13 @@ prong, turned 45° so that the two walls push it along the line to the goal (a s
 wall, frictionless as every contact here is, lets the object slide off it), and pushes
 it there a fixed depth into the contact. Depth matters: the object is nearly massless
 and its contacts are soft, so it moves at a speed set by how far the fork presses into
-it (about 6–8 cm/s at 3.5 cm), and a fork pushed faster passes through it.
+it (about 6–8 cm/s at 3.5 cm), and a fork pushed faster passes through it. What sets the
+speed is how many contact points MuJoCo finds between the fork and the object: each
+carries about 0.01 N against the object's slide damping (0.5 N s/m), and a deeper press
+finds fewer. A push that starts from the approach runs with the fork lagging its target,
+about 2.6 cm deep, six points and up to 10 cm/s; a push that restarts against a moved
+object settles 3.2 cm deep, with two points, at 4 cm/s. So after a jump the fork presses
+less deep while the object is slower than ``SPEED_WANT``.
 
 A push can run into the arm's reach: when the object is moved (or the line to the goal
 turns), the corner in use may need a pose past the joint ranges, and the fork, held at the
@@ -34,6 +40,8 @@ SWITCH_RATIO = 0.1  # a new approach is taken only if its IK cost is below this 
 LIFT_FRAMES = 3  # frames to lift the fork clear of the object before swinging to a new pose
 JUMP = 0.02  # [m] the object or the goal moved this far in one frame: it was moved, not pushed
 PATH_POINTS = 5  # pushing poses checked along the rest of a push
+SPEED_WANT, SPEED_FRAMES = 0.06, 3  # [m/s] object speed toward the goal wanted, over frames
+DEPTH_GAIN, DEPTH_LESS = 0.3, 0.008  # [m per m/s] less depth per speed missing, [m] at most
 STALL_FRAMES, STALL_GAIN = 10, 0.01  # a push stalls: under STALL_GAIN [m] nearer the goal in that many frames
 
 
@@ -55,10 +63,13 @@ class PusherExpert:
     (of the two) whose pose the arm reaches best is chosen from a few random starts.
     While pushing, once the pose is out of reach (IK cost over ``REACH_COST``) and another
     corner or IK branch reaches it, the fork lifts ``LIFT`` and comes at the object again.
-    ``approaches`` counts the approaches of the episode (1 without a recovery)."""
+    ``approaches`` counts the approaches of the episode (1 without a recovery). Once the
+    object or goal has jumped, the press eases by ``DEPTH_GAIN`` per m/s the object moves
+    under ``SPEED_WANT`` (at most ``DEPTH_LESS``)."""
 
-    def __init__(self, model: mujoco.MjModel, arm: Arm) -> None:
+    def __init__(self, model: mujoco.MjModel, arm: Arm, frame_s: float = 0.05) -> None:
         self.model = model
+        self.frame_s = frame_s  # [s] between two calls of ``act``
         self.data = mujoco.MjData(model)  # scratch data for forward kinematics
         self.body = model.body(FORK_BODY).id
         self.qpos_idx = arm.qpos_idx
@@ -75,6 +86,7 @@ class PusherExpert:
         self.q_start, self.q, self.q_above = q.copy(), q.copy(), q.copy()
         self.corner, self.phase, self.k, self.ik_cost = corner, "swing", 0, 0.0
         self.approaches = 1
+        self.jumped = False  # the object or the goal was moved in this episode
         self.seen: np.ndarray | None = None  # object and goal xy at the last frame
         self.to_goal: list[float] = []  # object to goal over the frames of this push [m]
 
@@ -176,6 +188,13 @@ class PusherExpert:
         self.lift_xy = x[:2]
         return True
 
+    def depth(self) -> float:
+        """How deep to press: ``PUSH_DEPTH``, less while a push after a jump runs slow."""
+        if not self.jumped or len(self.to_goal) <= SPEED_FRAMES:
+            return PUSH_DEPTH
+        speed = (self.to_goal[-SPEED_FRAMES - 1] - self.to_goal[-1]) / (SPEED_FRAMES * self.frame_s)
+        return PUSH_DEPTH - float(np.clip(DEPTH_GAIN * (SPEED_WANT - speed), 0.0, DEPTH_LESS))
+
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Joint targets for this frame."""
         height = float(obs["object_state"][2])
@@ -205,7 +224,8 @@ class PusherExpert:
         self.to_goal.append(float(np.linalg.norm(seen[2:] - seen[:2])))
         near = self.to_goal[-1] < HOLD_RADIUS
         self.phase = "hold" if near else "push"
-        q, cost = self.solve(*self.pose(obs, -0.005 if near else PUSH_DEPTH), height)
+        self.jumped |= moved
+        q, cost = self.solve(*self.pose(obs, -0.005 if near else self.depth()), height)
         if moved:  # the push starts over from here: will this corner reach along all of it?
             whole = max(cost, self.path_cost(obs, self.corner, self.q))
             if whole > REACH_COST and self._come_again(obs, whole, whole_push=True):

@@ -132,6 +132,31 @@ def test_the_expert_comes_at_a_moved_object_again_with_the_corner_that_reaches_i
         assert pusher.expert.approaches == 1 and pusher.object_to_goal() > 0.08
 
 
+@pytest.mark.parametrize("ease", [True, False])
+def test_after_the_object_is_moved_the_expert_presses_less_deep_while_the_push_is_slow(pusher, monkeypatch, ease):
+    """Seed 1037 with its object moved 5 cm at 2.0 s: pressed 3.5 cm deep against the moved
+    object, the fork touches it at two contact points and pushes it at 4 cm/s, too slow to
+    finish; easing the press while it is slow gets the faster contact back."""
+    import sims.gym.pusher_expert as pusher_expert
+
+    if not ease:
+        monkeypatch.setattr(pusher_expert, "DEPTH_LESS", 0.0)
+    obs, _ = pusher.reset(1037)
+    to_goal = []
+    for frame in range(EPISODE_FRAMES):
+        if frame == 40:
+            pusher.displace_object(np.array([0.0253, -0.0431]))
+            obs = pusher.observe()
+        obs, _, _, _, info = pusher.step(pusher.expert.act(obs))
+        to_goal.append(pusher.object_to_goal())
+    speed = (to_goal[59] - to_goal[79]) / 1.0  # [m/s] over the second from 3 s to 4 s
+    assert pusher.tracking().limit_violations == 0 and pusher.expert.approaches == 1
+    if ease:
+        assert speed > 0.05 and info["success"] and pusher.object_to_goal() < 0.03
+    else:
+        assert speed < 0.045 and not info["success"]
+
+
 @pytest.mark.slow
 def test_the_scripted_expert_succeeds_on_nearly_every_seed(pusher):
     from sims.core.drivers import ExpertDriver
