@@ -87,6 +87,7 @@ class PusherExpert:
         self.corner, self.phase, self.k, self.ik_cost = corner, "swing", 0, 0.0
         self.approaches = 1
         self.jumped = False  # the object or the goal was moved in this episode
+        self.check_reach = False  # moved since the push last checked its reach
         self.seen: np.ndarray | None = None  # object and goal xy at the last frame
         self.to_goal: list[float] = []  # object to goal over the frames of this push [m]
 
@@ -183,7 +184,7 @@ class PusherExpert:
             return False  # nothing reaches it better: keep pressing as near as the arm gets
         self.corner, self.q_above, self.ik_cost = corner, q_above, new_cost
         self.phase, self.k, self.approaches = "lift", 0, self.approaches + 1
-        self.seen, self.to_goal = None, []
+        self.to_goal = []
         x, _ = self.forward(self.q)
         self.lift_xy = x[:2]
         return True
@@ -199,6 +200,10 @@ class PusherExpert:
         """Joint targets for this frame."""
         height = float(obs["object_state"][2])
         self.k += 1
+        seen = obs["object_state"][[0, 1, 3, 4]]
+        if self.seen is not None and float(np.abs(seen - self.seen).max()) > JUMP:
+            self.jumped = self.check_reach = True  # seen in any phase, acted on once pushing
+        self.seen = seen
         if self.phase == "lift":  # straight up from where the fork is, then swing over
             _, rot = self.forward(self.q)
             lift = LIFT * min(1.0, self.k / LIFT_FRAMES)
@@ -218,15 +223,12 @@ class PusherExpert:
             if lift == 0:
                 self.phase = "push"
             return self.q.copy()
-        seen = obs["object_state"][[0, 1, 3, 4]]
-        moved = self.seen is not None and float(np.abs(seen - self.seen).max()) > JUMP
-        self.seen = seen
         self.to_goal.append(float(np.linalg.norm(seen[2:] - seen[:2])))
         near = self.to_goal[-1] < HOLD_RADIUS
         self.phase = "hold" if near else "push"
-        self.jumped |= moved
         q, cost = self.solve(*self.pose(obs, -0.005 if near else self.depth()), height)
-        if moved:  # the push starts over from here: will this corner reach along all of it?
+        if self.check_reach:  # the push starts over from here: will this corner reach along all of it?
+            self.check_reach = False
             whole = max(cost, self.path_cost(obs, self.corner, self.q))
             if whole > REACH_COST and self._come_again(obs, whole, whole_push=True):
                 return self.act(obs)
