@@ -90,6 +90,7 @@ class PusherExpert:
         self.check_reach = False  # moved since the push last checked its reach
         self.seen: np.ndarray | None = None  # object and goal xy at the last frame
         self.to_goal: list[float] = []  # object to goal over the frames of this push [m]
+        self.lift_xy = np.zeros(2)  # [m] where the fork lifts from when it comes at the object again
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position and rotation matrix of the fork at joint positions ``q``."""
@@ -168,18 +169,20 @@ class PusherExpert:
         cost, corner, q_push, xy, axis = min(options, key=lambda o: o[0])
         return cost, corner, self.solve(xy, axis, height, LIFT, starts=[q_push])[0]
 
+    def _starts(self, q: np.ndarray) -> list[np.ndarray]:
+        """IK starts for a new approach: ``q`` and eight drawn within the joint ranges."""
+        return [q] + [self.rng.uniform(self.lo, self.hi) for _ in range(8)]
+
     def reset(self, obs: dict[str, np.ndarray], seed: int) -> None:
         self.rng = np.random.default_rng(seed)
         q = obs["joint_states"]
-        starts = [q] + [self.rng.uniform(self.lo, self.hi) for _ in range(8)]
-        cost, corner, q_above = self.approach(obs, starts)
+        cost, corner, q_above = self.approach(obs, self._starts(q))
         self.reset_state(q, corner)
         self.ik_cost, self.q_above = cost, q_above
 
     def _come_again(self, obs: dict[str, np.ndarray], cost: float, whole_push: bool = False) -> bool:
         """Out of reach at ``cost``: start a new approach if another corner or branch reaches."""
-        starts = [self.q] + [self.rng.uniform(self.lo, self.hi) for _ in range(8)]
-        new_cost, corner, q_above = self.approach(obs, starts, whole_push)
+        new_cost, corner, q_above = self.approach(obs, self._starts(self.q), whole_push)
         if new_cost > min(0.5 * REACH_COST, SWITCH_RATIO * cost):
             return False  # nothing reaches it better: keep pressing as near as the arm gets
         self.corner, self.q_above, self.ik_cost = corner, q_above, new_cost
