@@ -14,6 +14,7 @@ from odeplan.cli.args import (
     count_list,
     int_list,
     nonnegative_float,
+    nonnegative_int,
     positive_float,
     positive_int,
     str_pair,
@@ -86,6 +87,12 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
         default="clean",
         help="suite --prepare: the expert's demonstrations alone (clean) or with DART and shove recoveries, "
         "observation noise and 4-member heads (robust; README, Meta-World)",
+    )
+    p.add_argument(
+        "--extra-dart",
+        type=nonnegative_int,
+        default=0,
+        help="suite --prepare --recipe robust: this many more DART demonstrations, seeds from 11000 (0)",
     )
     p.add_argument(
         "--demos",

@@ -13,6 +13,8 @@ measured with: the clean demonstrations, as many again with noise on the execute
 (DART) and half as many recovering from a shove, merged; the world model with a 1 cm std
 floor, L_v in dz/dτ and observation noise; both heads four-member ensembles trained 16000
 steps on noisy copies of every frame, the planner's with the plan hidden on half the samples.
+``extra_dart`` adds that many more DART demonstrations (seeds from ``EXTRA_DART_SEED``) to the
+robust recipe's data: the README's door-open-v3 and push-v3 checkpoints at 1000 demonstrations.
 """
 
 from __future__ import annotations
@@ -34,22 +36,32 @@ ROBUST_HEAD_STEPS = 16000
 ROBUST_NOISE_COPIES = 4  # noisy copies of every frame for the heads
 ROBUST_MEMBERS = 4  # MLPs per head, their targets averaged
 ROBUST_PLAN_DROPOUT = 0.5  # share of the planner head's samples with the plan hidden
+EXTRA_DART_SEED = 11000  # first seed of the robust recipe's extra DART demonstrations
 
 
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
     world_steps: int | None = None, head_steps: int | None = None, target_noise: float = 0.0,
-    recipe: str = "clean",
+    recipe: str = "clean", extra_dart: int = 0,
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes).
     ``recipe`` 'robust' collects and trains as the module docstring says (``target_noise``
-    is then its own, 1 cm); the manifest lists the steps either way."""
+    is then its own, 1 cm; ``extra_dart`` more DART demonstrations); the manifest lists the
+    steps either way."""
     if recipe not in RECIPES:
         raise SimConfigError(f"recipe must be one of {RECIPES}, got {recipe!r}")
+    if extra_dart < 0 or (extra_dart and recipe != "robust"):
+        raise SimConfigError(f"extra_dart must be >= 0 and only with the robust recipe, got {extra_dart} "
+                             f"with recipe {recipe!r}")  # fmt: skip
+    if recipe == "robust" and 10000 + demos + max(1, demos // 2) > EXTRA_DART_SEED and extra_dart:
+        raise SimConfigError(
+            f"demos {demos} would take the robust recipe's seeds past {EXTRA_DART_SEED}, "
+            f"where extra_dart's begin; at most {(EXTRA_DART_SEED - 10000) * 2 // 3} with extra_dart"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     if recipe == "robust":
-        data, collected = robust_demos(task, folder, demos, progress)
+        data, collected = robust_demos(task, folder, demos, progress, extra_dart)
     else:
         from sims.runs import collect
 
@@ -72,11 +84,12 @@ def options(kw: dict[str, Any]) -> str:
     return "".join(f" --{k.replace('_', '-')} {value(v)}" for k, v in kw.items())
 
 
-def robust_demos(task: str, folder: Path, demos: int, progress: bool) -> tuple[Path, list[str]]:
+def robust_demos(task: str, folder: Path, demos: int, progress: bool, extra_dart: int = 0) -> tuple[Path, list[str]]:
     """``folder/demos.hdf5``: ``demos`` clean expert demonstrations (seeds from 0), ``demos``
-    with DART noise on the executed targets (seeds from 10000) and ``demos // 2`` (at least
-    one) in which the arm is shoved and the expert recovers (seeds from 10000 + ``demos``),
-    merged; each part is kept, so an interrupted run resumes. Also the commands that make them."""
+    with DART noise on the executed targets (seeds from 10000), ``demos // 2`` (at least
+    one) in which the arm is shoved and the expert recovers (seeds from 10000 + ``demos``)
+    and ``extra_dart`` more with DART noise (seeds from ``EXTRA_DART_SEED``), merged; each
+    part is kept, so an interrupted run resumes. Also the commands that make them."""
     from odeplan.episode_writer import merge_files
     from sims.runs import collect
 
@@ -87,6 +100,9 @@ def robust_demos(task: str, folder: Path, demos: int, progress: bool) -> tuple[P
         (parts[1], demos, 10000, {"target_noise": ROBUST_TARGET_NOISE}),
         (parts[2], max(1, demos // 2), 10000 + demos, {"disturbances": "shove"}),
     ]
+    if extra_dart:
+        parts.append(folder / "dart_extra.hdf5")
+        plan.append((parts[3], extra_dart, EXTRA_DART_SEED, {"target_noise": ROBUST_TARGET_NOISE}))
     commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{options(kw)} --out {out}"
                 for out, n, seed, kw in plan]  # fmt: skip
     commands.append(f"merge_files {data} {' '.join(str(p) for p in parts)}  (odeplan.episode_writer)")
@@ -175,11 +191,11 @@ def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
     world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
-    target_noise: float = 0.0, envs: int = 1, recipe: str = "clean",
+    target_noise: float = 0.0, envs: int = 1, recipe: str = "clean", extra_dart: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means;
     ``envs`` > 1 runs each policy's episodes in that many worker processes (``sims.core.vector``);
-    ``recipe``: how ``prepare_size`` makes a missing checkpoint (``prepare``).
+    ``recipe`` and ``extra_dart``: how ``prepare_size`` makes a missing checkpoint (``prepare``).
 
     ``multitask``: also one world model and heads trained on every task's demonstrations
     together (``<root>/multitask``), each task told apart only by its goal observation,
@@ -191,13 +207,13 @@ def bench_suite(
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
     if prepare_size is not None:
         result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise,
-                             "recipe": recipe}  # fmt: skip
+                             "recipe": recipe, "extra_dart": extra_dart}  # fmt: skip
     for task in suite_tasks(suite, tasks):
         folder = root / task.split(":")[-1]
         ck = folder / "ck"
         if prepare_size is not None:
             ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise,
-                         recipe)  # fmt: skip
+                         recipe, extra_dart)  # fmt: skip
         if not (ck / "world").exists():
             raise MissingCheckpointError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}

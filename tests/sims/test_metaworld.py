@@ -167,10 +167,10 @@ def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_pa
 
 
 def test_the_robust_recipe_makes_what_its_manifest_says(tmp_path):
-    """``--recipe robust`` at a tiny size: clean, DART and shove demonstrations merged (seeds 0
-    up, 10000 up), the world model with the 1 cm floor, L_v in dz/dτ and observation noise,
-    both heads 4-member ensembles on noisy copies, the plan hidden on half the planner's
-    samples; every command its manifest lists is one the command line takes."""
+    """``--recipe robust`` at a tiny size: clean, DART and shove demonstrations and the extra
+    DART ones merged (seeds 0 up, 10000 up, 11000 up), the world model with the 1 cm floor,
+    L_v in dz/dτ and observation noise, both heads 4-member ensembles on noisy copies, the
+    plan hidden on half the planner's samples; every command its manifest lists is one the command line takes."""
     import shlex
 
     from odeplan.cli.parser import build_parser
@@ -178,12 +178,16 @@ def test_the_robust_recipe_makes_what_its_manifest_says(tmp_path):
     from sims.bench.suite import bench_suite
 
     result = bench_suite("metaworld", "reach-v3", tmp_path, episodes=1, mode="velocity", prepare_size="ci",
-                         demos=2, progress=False, world_steps=10, head_steps=20, recipe="robust")  # fmt: skip
-    assert result["prepare"]["recipe"] == "robust" and result["tasks"]["metaworld:reach-v3"]["expert"] == 1.0
+                         demos=2, progress=False, world_steps=10, head_steps=20, recipe="robust",
+                         extra_dart=1)  # fmt: skip
+    assert result["prepare"]["recipe"] == "robust" and result["prepare"]["extra_dart"] == 1
+    assert result["tasks"]["metaworld:reach-v3"]["expert"] == 1.0
     folder = tmp_path / "reach-v3"
     seeds = [e.seed for e in EpisodeReader(folder / "demos.hdf5").episodes()]
-    assert len(seeds) == 5 and seeds[:2] == [0, 1] and min(seeds[2:]) >= 10000  # 2 clean, 2 DART, 1 shoved
-    assert EpisodeReader(folder / "dart.hdf5").env_args["target_noise"] == 0.01
+    assert len(seeds) == 6 and seeds[:2] == [0, 1] and min(seeds[2:]) >= 10000  # 2 clean, 2 DART, 1 shoved
+    assert 10000 <= max(seeds[2:5]) < 11000 <= seeds[5]  # and 1 more DART from 11000
+    for part in ("dart.hdf5", "dart_extra.hdf5"):
+        assert EpisodeReader(folder / part).env_args["target_noise"] == 0.01, part
     world = json.loads((folder / "ck" / "world" / "config.json").read_text())
     assert world["loss"]["velocity_units"] == "tau" and min(world["backbone"]["std"]) >= 0.01 - 1e-9
     for head, dropout in (("idm-velocity", 0.5), ("bc", 0.0)):
@@ -195,12 +199,14 @@ def test_the_robust_recipe_makes_what_its_manifest_says(tmp_path):
     manifest = json.loads((folder / "ck" / "manifest.json").read_text())
     assert manifest["recipe"] == "robust"
     commands = [c for c in manifest["commands"] if c.startswith("odeplan ")]
-    assert [c.split()[1] for c in commands] == ["collect"] * 3 + ["train", "train-idm", "train-idm"]
+    assert [c.split()[1] for c in commands] == ["collect"] * 4 + ["train", "train-idm", "train-idm"]
     parser = build_parser()
     for command in commands:
         parser.parse_args(shlex.split(command)[1:])  # exits (SystemExit) on an option the CLI lacks
     with pytest.raises(SimConfigError, match="recipe must be one of"):
         bench_suite("metaworld", "reach-v3", tmp_path / "x", prepare_size="ci", recipe="dirty", progress=False)
+    with pytest.raises(SimConfigError, match="only with the robust recipe"):
+        bench_suite("metaworld", "reach-v3", tmp_path / "y", prepare_size="ci", extra_dart=5, progress=False)
 
 
 def test_merging_files_of_other_layouts_is_refused(tmp_path):
