@@ -130,7 +130,7 @@ def collect(
     max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
     frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
     mode: str = "velocity", disturbances: str | None = None, takeover: tuple[float, float] | None = None,
-    latency_ms: float | None = None,
+    latency_ms: float | None = None, settle_frames: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
@@ -146,7 +146,11 @@ def collect(
     uniformly in [a, b] for each seed and finishes the episode from the learner's states; those
     episodes are demonstrations again, so failed ones are skipped unless ``keep_failures``.
     ``latency_ms``: the compute time charged to each of the learner's plans instead of the
-    measured one, so that the same seeds give the same file on any machine and load."""
+    measured one, so that the same seeds give the same file on any machine and load.
+    ``settle_frames``: frames recorded after each episode's success, the driver going on (see
+    ``run_episode``), so the demonstrations show the state held at the goal; in ``env_args``."""
+    if settle_frames < 0:
+        raise SimConfigError(f"settle_frames counts frames recorded after success: >= 0, got {settle_frames}")
     if not (np.isfinite(target_noise) and target_noise >= 0):
         raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
     if takeover is not None:
@@ -167,6 +171,8 @@ def collect(
     env = registry.make_env(task, image_size=image_size, **kw)
     try:
         env_args = {**env.env_args(), "target_noise": float(target_noise)}
+        if settle_frames:  # absent otherwise, as in files written before the option
+            env_args["settle_frames"] = int(settle_frames)
         acting: Any = ExpertDriver(env)
         if driver != "expert":
             if driver not in ("planner", "bc"):
@@ -188,7 +194,8 @@ def collect(
             disturbance = chosen[k % len(chosen)] if chosen else None
             if takeover is not None:
                 acting.takeover_s = takeover_time(k, takeover)
-            return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance)
+            return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance,
+                               settle_frames=settle_frames)  # fmt: skip
 
         desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
         return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc)

@@ -57,7 +57,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
         demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
         target_noise=args.target_noise, envs=_one_count(args.envs), recipe=args.recipe,
-        extra_dart=args.extra_dart,
+        extra_dart=args.extra_dart, settle_frames=args.settle_frames,
     )  # fmt: skip
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]

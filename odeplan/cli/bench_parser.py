@@ -95,6 +95,12 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
         help="suite --prepare --recipe robust: this many more DART demonstrations, seeds from 11000 (0)",
     )
     p.add_argument(
+        "--settle-frames",
+        type=nonnegative_int,
+        default=0,
+        help="suite --prepare: collect --settle-frames (frames recorded after each success, the goal held; 0)",
+    )
+    p.add_argument(
         "--demos",
         type=positive_int,
         default=None,

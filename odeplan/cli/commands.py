@@ -30,6 +30,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         disturbances=args.disturbances,
         takeover=args.takeover,
         latency_ms=args.latency_ms,
+        settle_frames=args.settle_frames,
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "

@@ -22,6 +22,7 @@ from odeplan.cli.args import (
     key_list,
     key_values,
     nonnegative_float,
+    nonnegative_int,
     positive_float,
     positive_int,
     rate_arg,
@@ -81,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="--driver planner|bc: the expert takes control at a time drawn in [A, B] s and finishes the episode",
     )
     p.add_argument("--latency-ms", type=nonnegative_float, default=None, help="--driver planner|bc: " + LATENCY_HELP)
+    p.add_argument(
+        "--settle-frames",
+        type=nonnegative_int,
+        default=0,
+        help="frames recorded after each success while the driver goes on, so the episode shows the goal held (0)",
+    )
     p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)

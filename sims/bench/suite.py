@@ -15,6 +15,8 @@ floor, L_v in dz/dτ and observation noise; both heads four-member ensembles tra
 steps on noisy copies of every frame, the planner's with the plan hidden on half the samples.
 ``extra_dart`` adds that many more DART demonstrations (seeds from ``EXTRA_DART_SEED``) to the
 robust recipe's data: the README's door-open-v3 and push-v3 checkpoints at 1000 demonstrations.
+``settle_frames`` records that many frames after each demonstration's success, the expert going
+on (``odeplan collect --settle-frames``), so the demonstrations show the goal held.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ EXTRA_DART_SEED = 11000  # first seed of the robust recipe's extra DART demonstr
 def prepare(
     task: str, folder: Path, demos: int, size: str, lr: float, mode: str, progress: bool,
     world_steps: int | None = None, head_steps: int | None = None, target_noise: float = 0.0,
-    recipe: str = "clean", extra_dart: int = 0,
+    recipe: str = "clean", extra_dart: int = 0, settle_frames: int = 0,
 ) -> Path:  # fmt: skip
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes).
@@ -61,12 +63,13 @@ def prepare(
         )
     folder.mkdir(parents=True, exist_ok=True)
     if recipe == "robust":
-        data, collected = robust_demos(task, folder, demos, progress, extra_dart)
+        data, collected = robust_demos(task, folder, demos, progress, extra_dart, settle_frames)
     else:
         from sims.runs import collect
 
         data = folder / "demos.hdf5"
         kw: dict[str, Any] = {"target_noise": target_noise} if target_noise else {}
+        kw.update({"settle_frames": settle_frames} if settle_frames else {})
         collect(task, demos, data, image_size=0, progress=progress, **kw)
         collected = [f"odeplan collect --task {task} --episodes {demos} --seed 0{options(kw)} --out {data}"]
     return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps, recipe, collected)
@@ -84,7 +87,9 @@ def options(kw: dict[str, Any]) -> str:
     return "".join(f" --{k.replace('_', '-')} {value(v)}" for k, v in kw.items())
 
 
-def robust_demos(task: str, folder: Path, demos: int, progress: bool, extra_dart: int = 0) -> tuple[Path, list[str]]:
+def robust_demos(
+    task: str, folder: Path, demos: int, progress: bool, extra_dart: int = 0, settle_frames: int = 0
+) -> tuple[Path, list[str]]:
     """``folder/demos.hdf5``: ``demos`` clean expert demonstrations (seeds from 0), ``demos``
     with DART noise on the executed targets (seeds from 10000), ``demos // 2`` (at least
     one) in which the arm is shoved and the expert recovers (seeds from 10000 + ``demos``)
@@ -103,6 +108,8 @@ def robust_demos(task: str, folder: Path, demos: int, progress: bool, extra_dart
     if extra_dart:
         parts.append(folder / "dart_extra.hdf5")
         plan.append((parts[3], extra_dart, EXTRA_DART_SEED, {"target_noise": ROBUST_TARGET_NOISE}))
+    if settle_frames:
+        plan = [(out, n, seed, {**kw, "settle_frames": settle_frames}) for out, n, seed, kw in plan]
     commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{options(kw)} --out {out}"
                 for out, n, seed, kw in plan]  # fmt: skip
     commands.append(f"merge_files {data} {' '.join(str(p) for p in parts)}  (odeplan.episode_writer)")
@@ -191,11 +198,11 @@ def bench_suite(
     suite: str, tasks: str | None, root: str | Path, episodes: int = 50, seed: int = 1000, mode: str = "sequential",
     prepare_size: str | None = None, demos: int = 200, lr: float = 1e-3, progress: bool = True,
     world_steps: int | None = None, head_steps: int | None = None, multitask: bool = False,
-    target_noise: float = 0.0, envs: int = 1, recipe: str = "clean", extra_dart: int = 0,
+    target_noise: float = 0.0, envs: int = 1, recipe: str = "clean", extra_dart: int = 0, settle_frames: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """Success per task of planner, bc and expert (``odeplan bench suite`` JSON), and their means;
     ``envs`` > 1 runs each policy's episodes in that many worker processes (``sims.core.vector``);
-    ``recipe`` and ``extra_dart``: how ``prepare_size`` makes a missing checkpoint (``prepare``).
+    ``recipe``, ``extra_dart`` and ``settle_frames``: how ``prepare_size`` makes a missing checkpoint (``prepare``).
 
     ``multitask``: also one world model and heads trained on every task's demonstrations
     together (``<root>/multitask``), each task told apart only by its goal observation,
@@ -207,13 +214,13 @@ def bench_suite(
     result: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "mode": mode, "tasks": {}}
     if prepare_size is not None:
         result["prepare"] = {"size": prepare_size, "demos": demos, "lr": lr, "target_noise": target_noise,
-                             "recipe": recipe, "extra_dart": extra_dart}  # fmt: skip
+                             "recipe": recipe, "extra_dart": extra_dart, "settle_frames": settle_frames}  # fmt: skip
     for task in suite_tasks(suite, tasks):
         folder = root / task.split(":")[-1]
         ck = folder / "ck"
         if prepare_size is not None:
             ck = prepare(task, folder, demos, prepare_size, lr, mode, progress, world_steps, head_steps, target_noise,
-                         recipe, extra_dart)  # fmt: skip
+                         recipe, extra_dart, settle_frames)  # fmt: skip
         if not (ck / "world").exists():
             raise MissingCheckpointError(f"no checkpoint for {task} at {ck} (pass --prepare ci|default to make one)")
         row: dict[str, Any] = {}

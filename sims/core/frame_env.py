@@ -45,7 +45,7 @@ class FrameLoop:
         self.max_control_steps = int(env.max_steps) + CAP_MARGIN_STEPS
         self.position_dims = int(env.env_args()["action_layout"]["relative_dims"])
         self._obs: dict[str, np.ndarray] = {}
-        self._last: tuple[float, bool, bool] = (0.0, False, False)
+        self._last: tuple[float, bool, bool, bool] = (0.0, False, False, False)  # reward, success, done, limit
 
     @property
     def data(self) -> mujoco.MjData:
@@ -62,7 +62,7 @@ class FrameLoop:
 
     def reset(self, seed: int) -> dict[str, np.ndarray]:
         self._obs, _ = self.env.reset(seed)
-        self._last = (0.0, False, False)
+        self._last = (0.0, False, False, False)
         return self._obs
 
     def observe(self) -> dict[str, np.ndarray]:
@@ -84,11 +84,11 @@ class FrameLoop:
     def control_step(self, target: np.ndarray) -> None:
         self._obs, reward, terminated, truncated, info = self.env.step(target)
         success = bool(info["success"])
-        self._last = (float(reward), success, bool(terminated or truncated))
+        self._last = (float(reward), success, bool(terminated or truncated), bool(truncated))
 
     def evaluate(self) -> Outcome:
-        reward, success, done = self._last
-        return Outcome(reward, success, done)
+        reward, success, done, limit = self._last
+        return Outcome(reward, success, done, limit)
 
     def tracking(self) -> TrackingStats:
         stats: TrackingStats = self.env.tracking()

@@ -38,11 +38,13 @@ from sims.exceptions import DivergedError, InvalidActionError, SimConfigError
 @dataclass(frozen=True)
 class Outcome:
     """The environment's verdict at the end of a frame: reward, success, and whether the
-    episode is over (success that ends it, or its time limit)."""
+    episode is over (success that ends it, or its time limit: ``limit``, after which the
+    environment takes no more steps)."""
 
     reward: float
     success: bool
     done: bool
+    limit: bool = False
 
 
 class LoopEnv(Protocol):
@@ -158,6 +160,7 @@ ON_DIVERGENCE = ("fault", "raise")
 def run_episode(
     env: LoopEnv, driver: Driver, seed: int, *, view: View | None = None, record: bool = False,
     target_noise: float = 0.0, on_divergence: str = "fault", disturbance: Disturbance | None = None,
+    settle_frames: int = 0,
 ) -> EpisodeResult:  # fmt: skip
     """One closed-loop episode from ``seed``; never raises on a driver or tracker fault.
 
@@ -167,19 +170,26 @@ def run_episode(
     standard deviation on its position dimensions, drawn once per frame, while the clean
     target is recorded (DART); ``on_divergence``: 'fault' ends a diverged episode as a failed
     one, 'raise' raises ``DivergedError``; ``disturbance``: what goes wrong during the episode
-    (``sims.core.disturbances``; the same for every policy on the same seed)."""
+    (``sims.core.disturbances``; the same for every policy on the same seed);
+    ``settle_frames`` > 0, recording: after the success that ends the episode the driver goes
+    on for that many frames (up to the time limit), recorded, so that a demonstration also
+    shows the state held at the goal; success and its time stay those of the first success."""
     disturbance = disturbance or Disturbance()
     disturbance.check(env)
     with disturbance.episode(env, driver) as disturbed:
-        return _run_episode(env, disturbed, seed, view, record, target_noise, on_divergence, disturbance)
+        return _run_episode(env, disturbed, seed, view, record, target_noise, on_divergence, disturbance,
+                            settle_frames)  # fmt: skip
 
 
 def _run_episode(
     env: LoopEnv, driver: Driver, seed: int, view: View | None, record: bool, target_noise: float,
-    on_divergence: str, disturbance: Disturbance,
+    on_divergence: str, disturbance: Disturbance, settle_frames: int = 0,
 ) -> EpisodeResult:  # fmt: skip
     if on_divergence not in ON_DIVERGENCE:
         raise SimConfigError(f"on_divergence must be one of {ON_DIVERGENCE}, got {on_divergence!r}")
+    if settle_frames < 0 or (settle_frames and not record):
+        raise SimConfigError(f"settle_frames records frames after success: >= 0 and only when recording, got "
+                             f"{settle_frames} with record={record}")  # fmt: skip
     if not (np.isfinite(target_noise) and target_noise >= 0):
         raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
     obs = env.reset(seed)
@@ -208,6 +218,7 @@ def _run_episode(
     frames: list[np.ndarray] = []
     errors: list[float] = []
     success, success_time, diverged, episode_return = False, None, None, 0.0
+    settle: int | None = None  # frames still to record after the first success
     frame_steps, step = env.frame_steps, 0
     while step < env.max_control_steps:
         t = env.time
@@ -243,14 +254,19 @@ def _run_episode(
         if step % frame_steps == 0:
             outcome = env.evaluate()
             episode_return += outcome.reward
-            if buffer is not None:
-                buffer.outcome(outcome.reward, outcome.done and outcome.success)
-            if outcome.done:
+            if settle is None and outcome.done:
                 success = outcome.success
                 success_time = env.time if success else None
+                settle = settle_frames if success else 0
+            elif settle is not None:
+                settle -= 1
+            if buffer is not None:
+                buffer.outcome(outcome.reward, settle == 0 and success)
+            if settle == 0 or outcome.limit:
                 break
     else:
-        faults.add(f"episode stopped at its cap of {env.max_control_steps} control steps")
+        if settle is None:
+            faults.add(f"episode stopped at its cap of {env.max_control_steps} control steps")
     report = driver.report()
     tracking = env.tracking()
     duration = guard.last_time if diverged is not None else env.time  # MuJoCo's reset set data.time back

@@ -89,7 +89,7 @@ class PandaLoop:
 
     def evaluate(self) -> Outcome:
         reward, terminated, truncated, _ = self.env.evaluate()
-        return Outcome(reward, terminated, terminated or truncated)
+        return Outcome(reward, terminated, terminated or truncated, truncated)
 
     def tracking(self) -> TrackingStats:
         return self.tracking_env.tracked.stats

@@ -141,6 +141,41 @@ def test_collect_train_and_plan_end_to_end_at_a_tiny_size(tmp_path, tiny_checkpo
         main(["run", "--task", "metaworld:nope-v3"])
 
 
+def test_settle_frames_record_the_goal_held_after_success(tmp_path):
+    """``collect --settle-frames 5``: the same demonstration, 5 frames longer, its success and the
+    frame of success unchanged, ending where the goal observation was taken (the expert going on
+    for ``GOAL_SETTLE_STEPS`` after success); refused when negative or outside a recording."""
+    from odeplan.data import EpisodeReader
+    from sims.core.drivers import ExpertDriver
+    from sims.metaworld.mocap import GOAL_SETTLE_STEPS
+    from sims.runs import collect
+
+    for k in (0, GOAL_SETTLE_STEPS):
+        collect("metaworld:push-v3", 2, tmp_path / f"s{k}.hdf5", image_size=0, progress=False, settle_frames=k)
+    plain, settled = (EpisodeReader(tmp_path / f"s{k}.hdf5") for k in (0, GOAL_SETTLE_STEPS))
+    assert "settle_frames" not in plain.env_args and settled.env_args["settle_frames"] == GOAL_SETTLE_STEPS
+    for i in range(2):
+        a, b = plain.episode(i), settled.episode(i)
+        assert a.seed == b.seed and a.success and b.success and len(b) == len(a) + GOAL_SETTLE_STEPS
+        np.testing.assert_array_equal(a.obs["ee_pos"][:-1], b.obs["ee_pos"][: len(a) - 1])  # the same until success
+        assert not b.dones[:-2].any() and list(b.dones[-2:]) == list(a.dones[-2:]) == [1, 1]  # the end, as before
+        goal = b.goal["object_state"]  # where the settled episode ends, not the plain one
+        end = np.linalg.norm(b.obs["object_state"][-1] - goal)
+        assert end < 0.01 < np.linalg.norm(a.obs["object_state"][-1] - goal), (i, end)
+    limit = len(plain.episode(0)) + 2  # seed 0's success, then 2 steps to the time limit
+    env = MetaWorldEnv("metaworld:push-v3", image_size=0, max_steps=limit)
+    try:
+        loop = FrameLoop(env)
+        with pytest.raises(SimConfigError, match="settle_frames"):
+            run_episode(loop, ExpertDriver(loop), seed=0, settle_frames=3)  # not recording
+        with pytest.raises(SimConfigError, match="settle_frames"):
+            collect("metaworld:reach-v3", 1, tmp_path / "x.hdf5", image_size=0, progress=False, settle_frames=-1)
+        result = run_episode(loop, ExpertDriver(loop), seed=0, record=True, settle_frames=100)
+        assert result.success and result.faults == 0 and result.control_steps == limit  # the limit ends it, no fault
+    finally:
+        env.close()
+
+
 def test_bench_suite_prepares_missing_checkpoints_and_reports_each_policy(tmp_path):
     from odeplan.data import EpisodeReader
     from sims.bench.suite import bench_suite, suite_tasks
