@@ -71,7 +71,9 @@ def prepare(
         kw: dict[str, Any] = {"target_noise": target_noise} if target_noise else {}
         kw.update({"settle_frames": settle_frames} if settle_frames else {})
         collect(task, demos, data, image_size=0, progress=progress, **kw)
-        collected = [f"odeplan collect --task {task} --episodes {demos} --seed 0{options(kw)} --out {data}"]
+        collected = [
+            f"odeplan collect --task {task} --episodes {demos} --seed 0 --image-size 0{options(kw)} --out {data}"
+        ]
     return train_checkpoint(folder, data, size, lr, mode, progress, world_steps, head_steps, recipe, collected)
 
 
@@ -110,7 +112,7 @@ def robust_demos(
         plan.append((parts[3], extra_dart, EXTRA_DART_SEED, {"target_noise": ROBUST_TARGET_NOISE}))
     if settle_frames:
         plan = [(out, n, seed, {**kw, "settle_frames": settle_frames}) for out, n, seed, kw in plan]
-    commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed}{options(kw)} --out {out}"
+    commands = [f"odeplan collect --task {task} --episodes {n} --seed {seed} --image-size 0{options(kw)} --out {out}"
                 for out, n, seed, kw in plan]  # fmt: skip
     commands.append(f"merge_files {data} {' '.join(str(p) for p in parts)}  (odeplan.episode_writer)")
     if not data.exists():
