@@ -49,14 +49,14 @@ def prepare(
     """Make ``folder/ck`` for ``task`` as ``odeplan collect``, ``train`` and ``train-idm`` do
     (state observations; stages already done are skipped, so an interrupted run resumes).
     ``recipe`` 'robust' collects and trains as the module docstring says (``target_noise``
-    is then its own, 1 cm; ``extra_dart`` more DART demonstrations); the manifest lists the
-    steps either way."""
+    is then its own, 1 cm; ``extra_dart`` more DART demonstrations); ``settle_frames``, either
+    recipe: frames recorded after each success; the manifest lists the steps either way."""
     if recipe not in RECIPES:
         raise SimConfigError(f"recipe must be one of {RECIPES}, got {recipe!r}")
     if extra_dart < 0 or (extra_dart and recipe != "robust"):
         raise SimConfigError(f"extra_dart must be >= 0 and only with the robust recipe, got {extra_dart} "
                              f"with recipe {recipe!r}")  # fmt: skip
-    if recipe == "robust" and 10000 + demos + max(1, demos // 2) > EXTRA_DART_SEED and extra_dart:
+    if extra_dart and 10000 + demos + max(1, demos // 2) > EXTRA_DART_SEED:  # the shoved part's seeds end there
         raise SimConfigError(
             f"demos {demos} would take the robust recipe's seeds past {EXTRA_DART_SEED}, "
             f"where extra_dart's begin; at most {(EXTRA_DART_SEED - 10000) * 2 // 3} with extra_dart"
