@@ -4,6 +4,8 @@ drivers from the core, the one closed loop (``sims.core.loop.run_episode``)."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from sims.core.drivers import (
 )  # fmt: skip
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.recording import record_demos
+from sims.core.seeds import parse_conditions, select_seeds, write_seeds
 from sims.core.video import write_video
 from sims.exceptions import MissingCheckpointError, SimConfigError
 
@@ -130,7 +133,7 @@ def collect(
     max_attempts: int | None = None, progress: bool = True, target_noise: float = 0.0,
     frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
     mode: str = "velocity", disturbances: str | None = None, takeover: tuple[float, float] | None = None,
-    latency_ms: float | None = None, settle_frames: int = 0,
+    latency_ms: float | None = None, settle_frames: int = 0, seeds: Sequence[int] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
@@ -148,7 +151,13 @@ def collect(
     ``latency_ms``: the compute time charged to each of the learner's plans instead of the
     measured one, so that the same seeds give the same file on any machine and load.
     ``settle_frames``: frames recorded after each episode's success, the driver going on (see
-    ``run_episode``), so the demonstrations show the state held at the goal; in ``env_args``."""
+    ``run_episode``), so the demonstrations show the state held at the goal; in ``env_args``.
+    ``seeds``: the attempts' seeds, strictly increasing, in place of ``seed, seed + 1, …`` (more
+    demonstrations where a learnt policy fails: ``choose_seeds`` finds them by the start state)."""
+    if seeds is not None:
+        seeds = [int(s) for s in seeds]
+        if not seeds or any(b <= a for a, b in itertools.pairwise(seeds)):
+            raise SimConfigError(f"seeds must be a non-empty, strictly increasing list, got {seeds[:8]}…")
     if settle_frames < 0:
         raise SimConfigError(f"settle_frames counts frames recorded after success: >= 0, got {settle_frames}")
     if not (np.isfinite(target_noise) and target_noise >= 0):
@@ -198,9 +207,25 @@ def collect(
                                settle_frames=settle_frames)  # fmt: skip
 
         desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
-        return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc)
+        return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc, seeds)
     finally:
         env.close()
+
+
+def choose_seeds(
+    task: str, where: str, first: int, count: int, scan: int, out: str | Path, progress: bool = True
+) -> list[int]:  # fmt: skip
+    """Seeds of ``task`` from ``first`` on whose first observation meets ``where``
+    (``"KEY[i]<v,…"``, see ``sims.core.seeds``), written to ``out`` for ``collect(seeds=…)``."""
+    conditions = parse_conditions(where)
+    env = registry.make_env(registry.check_task(task), image_size=0)
+    try:
+        seeds, last = select_seeds(env, conditions, first, count, scan, progress)
+    finally:
+        env.close()
+    rule = ",".join(str(c) for c in conditions)
+    write_seeds(out, seeds, f"{task}: {len(seeds)} of seeds {first}-{last} whose first observation has {rule}")
+    return seeds
 
 
 def takeover_time(seed: int, window: tuple[float, float]) -> float:

@@ -12,6 +12,7 @@ from odeplan.exceptions import UsageError
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
+    from sims.core.seeds import read_seeds
     from sims.runs import collect
 
     summary = collect(
@@ -31,6 +32,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         takeover=args.takeover,
         latency_ms=args.latency_ms,
         settle_frames=args.settle_frames,
+        seeds=read_seeds(args.seeds_file) if args.seeds_file else None,
     )
     print(
         f"{summary['path']}: {summary['episodes']} episodes "
@@ -38,6 +40,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
     )
     write_json(args.json, summary)
     return 0 if summary["episodes"] >= args.episodes else 1
+
+
+def cmd_seeds(args: argparse.Namespace) -> int:
+    from sims.runs import choose_seeds
+
+    seeds = choose_seeds(args.task, args.where, args.first, args.count, args.scan, args.out, not args.quiet)
+    print(f"{args.out}: {len(seeds)} seeds of {args.count} asked, looked for from {args.first} on")
+    return 0 if len(seeds) == args.count else 1
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -37,6 +37,7 @@ from odeplan.cli.commands import (
     cmd_export,
     cmd_predict,
     cmd_run,
+    cmd_seeds,
     cmd_train,
     cmd_train_backbone,
     cmd_train_camera,
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--frame-rate", type=rate_arg, default=None, help="[Hz] Panda tasks (20); others record at their own"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--seeds-file", default=None, help="play these seeds in order instead (odeplan seeds writes one)")
     p.add_argument("--keep-failures", action="store_true", help="also keep episodes the expert failed")
     p.add_argument(
         "--target-noise",
@@ -91,6 +93,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the summary (episodes, attempts, successes, diverged) as JSON")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("seeds", help="list the seeds whose first observation meets conditions (for collect)")
+    p.add_argument("--task", type=task_name, default="push", help=TASK_HELP)
+    p.add_argument(
+        "--where",
+        required=True,
+        help="KEY[INDEX]<VALUE,... on the first observation, all to hold (e.g. object_state[1]<0.225)",
+    )
+    p.add_argument("--from", dest="first", type=int, required=True, help="first seed looked at (10000 up for data)")
+    p.add_argument("--count", type=positive_int, required=True, help="seeds wanted")
+    p.add_argument("--scan", type=positive_int, default=10000, help="seeds looked at, at most")
+    p.add_argument("--out", required=True, help="text file, one seed per line (a new file)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_seeds)
 
     add_bench_parser(sub)
 

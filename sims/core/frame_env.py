@@ -65,6 +65,12 @@ class FrameLoop:
         self._last = (0.0, False, False, False)
         return self._obs
 
+    def start(self, seed: int) -> dict[str, np.ndarray]:
+        """Episode ``seed``'s first observation, without the expert's run to its goal (cheap:
+        for choosing seeds by where they start); ``reset`` before stepping."""
+        obs: dict[str, np.ndarray] = self.env.start(seed)
+        return obs
+
     def observe(self) -> dict[str, np.ndarray]:
         return self._obs
 

@@ -3,7 +3,8 @@ that keeps every finished episode (the file format and its writer are ``odeplan.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from itertools import count
 from typing import Any
 
 import numpy as np
@@ -59,19 +60,29 @@ class EpisodeBuffer:
 
 def record_demos(
     play: Callable[[int], Any], writer: EpisodeWriter, episodes: int, seed: int, keep_failures: bool,
-    max_attempts: int | None, progress: bool, desc: str,
+    max_attempts: int | None, progress: bool, desc: str, seeds: Sequence[int] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Play episodes from seed ``seed`` on (after those ``writer`` already holds) until it holds
     ``episodes``. ``play(seed)`` gives an ``EpisodeResult`` with its recording; failed ones are
     skipped unless ``keep_failures``, diverged ones always (the run goes on with the next seed).
+    ``seeds`` (increasing): play these in order instead of ``seed, seed + 1, …``, those up to
+    the last one the file holds skipped, so a resumed run goes on where it stopped.
     The writer is closed, so every finished episode is kept."""
     attempts = successes = diverged = 0
-    next_seed = max([seed - 1, *writer.seeds]) + 1
+    last = max(writer.seeds, default=None)
+    order: Iterator[int]
+    if seeds is None:
+        order = count(seed if last is None else max(seed, last + 1))
+    else:
+        order = iter([s for s in seeds if last is None or s > last])
     limit = max_attempts if max_attempts is not None else 3 * episodes + 10
     faults: list[str] = []
     bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=desc, disable=not progress)
     try:
         while writer.count < episodes and attempts < limit:
+            next_seed = next(order, None)
+            if next_seed is None:
+                break  # the seed list is spent
             result = play(next_seed)
             attempts += 1
             successes += result.success
@@ -81,7 +92,6 @@ def record_demos(
             elif result.episode is not None and (result.success or keep_failures):
                 writer.add(result.episode)
                 bar.update(1)
-            next_seed += 1
             bar.set_postfix(success=f"{successes}/{attempts}")
     finally:
         bar.close()

@@ -107,6 +107,10 @@ class PusherEnv:
         self.goal = self._goals(seed)
         return self._start(seed), {"seed": seed}
 
+    def start(self, seed: int) -> dict[str, np.ndarray]:
+        """Episode ``seed``'s first observation, without the expert's run to its goal."""
+        return self._start(seed)
+
     def _start(self, seed: int) -> dict[str, np.ndarray]:
         self.env.reset(seed=int(seed))
         self.tracked.reset()

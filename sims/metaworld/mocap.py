@@ -133,6 +133,12 @@ class MetaWorldEnv:
             self._reset_raw(seed)
         return self.observe(), {"seed": seed}
 
+    def start(self, seed: int) -> dict[str, np.ndarray]:
+        """Episode ``seed``'s first observation, without the expert's run to its goal."""
+        with self._quiet():
+            self._reset_raw(seed)
+        return self.observe()
+
     def _expert_goal(self, seed: int) -> Goal:
         self._reset_raw(seed)
         settle: int | None = None  # steps left once Meta-World reports success

@@ -63,6 +63,12 @@ class PandaLoop:
         self.expert.reset(obs)
         return obs
 
+    def start(self, seed: int) -> dict[str, np.ndarray]:
+        """Episode ``seed``'s first observation; ``reset`` before stepping."""
+        obs, _ = self.tracking_env.reset(seed=seed)
+        self._obs = None
+        return obs
+
     def observe(self) -> dict[str, np.ndarray]:
         """The observation of the current state (made once per state)."""
         if self._obs is None:
