@@ -21,6 +21,9 @@ Meta-World:
   one-step target, 5 mm of error was half the hand's top speed);
 - seeds: episode ``seed`` draws the object and goal positions from Meta-World's own
   random reset space with that seed (reproducible);
+- the scripted expert: Meta-World's own policy for the task, except where
+  ``sims.metaworld.experts`` gives one that a learnt policy's states do not defeat
+  (door-open-v3);
 - the goal observation is the state (and frame) the scripted expert reaches from the
   same seed, a few steps after Meta-World reports success — privileged, as the goal
   images of the project's own tasks are.
@@ -40,6 +43,7 @@ from sims.core.goal import Goal, GoalMemo
 from sims.core.render import Renderer
 from sims.core.tracked_step import TrackingStats
 from sims.exceptions import InvalidActionError, MissingDependencyError, UnknownTaskError
+from sims.metaworld.experts import expert_for
 
 PREFIX = "metaworld:"
 CAMERA = "corner"
@@ -91,7 +95,7 @@ class MetaWorldEnv:
         self.env._set_task_called = True
         self.env.max_path_length = max_steps
         self.max_steps = max_steps
-        self.policy = ENV_POLICY_MAP[self.name]()  # type: ignore[abstract]
+        self.policy = expert_for(self.name, ENV_POLICY_MAP[self.name]())  # type: ignore[abstract]
         self.image_size = image_size
         self.renderer = Renderer(self.env.model, image_size, CAMERA) if image_size else None
         self.dt = float(self.env.dt)  # 5 physics steps of 2.5 ms
@@ -156,7 +160,7 @@ class MetaWorldEnv:
 
     def _expert_step(self) -> tuple[bool, bool]:
         """One step of the scripted expert, its action sent as it is: (success, truncated)."""
-        raw, _, _, truncated, info = self.env.step(self.policy.get_action(self._raw))
+        raw, _, _, truncated, info = self.env.step(self.policy.get_action(self._raw.copy()))
         self.steps += 1
         self._raw = np.asarray(raw, dtype=np.float64)
         return bool(info["success"]), bool(truncated)
@@ -182,7 +186,7 @@ class MetaWorldEnv:
     def expert_target(self) -> np.ndarray:
         """The scripted expert's action at the current state, as a target (the recorded form)."""
         with self._quiet():
-            a = np.clip(self.policy.get_action(self._raw), -1.0, 1.0)
+            a = np.clip(self.policy.get_action(self._raw.copy()), -1.0, 1.0)
         return np.concatenate([self._raw[:3] + a[:3] * self.env.action_scale * TARGET_STEPS, a[3:4]])
 
     def target_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -152,7 +152,7 @@ class TorqueSawyerEnv(MetaWorldEnv):
     def expert_target(self) -> np.ndarray:
         """Meta-World's scripted policy at the current state, as joint targets and gripper."""
         with self._quiet():
-            a = np.clip(self.policy.get_action(self._raw), -1.0, 1.0)
+            a = np.clip(self.policy.get_action(self._raw.copy()), -1.0, 1.0)
         env = self.env
         hand = np.clip(self.data.xpos[self.hand] + a[:3] * env.action_scale * LEAD_STEPS, env.mocap_low,
                        env.mocap_high)  # fmt: skip
