@@ -11,8 +11,9 @@ and stays pressed there, and from that state Meta-World's policy also says "forw
 down", so its labels cannot teach a way out. ``DoorOpenExpert`` flies to the approach point
 until the hand is within ``FRONT`` of the handle's x, from any state in front of the handle
 (so from the pressed one it goes up and over); from there on (dropping behind the handle,
-then pulling the door with the hand hooked on its far side, never more than 2 cm short of
-the handle's x) it is Meta-World's policy unchanged.
+then pulling the door with the hand hooked on its far side, at most 2.3 cm short of
+the handle's x once the door moves, over the 1000 demonstrations of the robust recipe) it is
+Meta-World's policy unchanged.
 """
 
 from __future__ import annotations
