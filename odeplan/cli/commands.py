@@ -15,6 +15,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from sims.core.seeds import read_seeds
     from sims.runs import collect
 
+    if args.seeds_file and args.seed != 0:
+        raise UsageError(f"--seeds-file {args.seeds_file} gives the seeds; leave out --seed (got {args.seed})")
     summary = collect(
         args.task,
         args.episodes,

@@ -98,3 +98,17 @@ def test_start_is_the_first_observation_reset_gives(task):
         assert not np.allclose(env.start(10000)["object_state"], env.start(10001)["object_state"])
     finally:
         env.close()
+
+
+def test_a_bad_seed_list_is_named_and_a_seed_beside_it_refused(tmp_path, capsys):
+    path = tmp_path / "s.txt"
+    path.write_text("# chosen\n10002\n10x\n")
+    with pytest.raises(SimConfigError, match=r"s.txt:3: a seed is an integer, got '10x'"):
+        read_seeds(path)
+    with pytest.raises(SimConfigError, match="cannot read the seed list"):
+        read_seeds(tmp_path / "missing.txt")
+    path.write_text("10002\n")
+    argv = ["collect", "--task", "push", "--seeds-file", str(path), "--seed", "5", "--out", str(tmp_path / "x.hdf5")]
+    assert main(argv) == 2
+    assert "gives the seeds; leave out --seed (got 5)" in capsys.readouterr().err
+    assert not (tmp_path / "x.hdf5").exists()
