@@ -6,7 +6,7 @@ down as soon as the hand is within 12 cm (horizontally) of a point 5 cm in front
 aiming 1 cm behind the handle. The hand then descends while still up to 7 cm in front of
 the handle, and clears it only because it is moving fast and high. A learnt policy whose
 hand runs 3–4 cm lower on the way (the planner on the seeds whose handle starts in the
-corner x < 0.215 m, y > 0.71 m of its range) lands its fingers on the handle's front face
+corner x < 0.215 m, y > 0.705 m of its range) lands its fingers on the handle's front face
 and stays pressed there, and from that state Meta-World's policy also says "forward and
 down", so its labels cannot teach a way out. ``DoorOpenExpert`` flies to the approach point
 until the hand is within ``FRONT`` of the handle's x, from any state in front of the handle
@@ -35,7 +35,7 @@ class DoorOpenExpert:
 
     def get_action(self, raw: np.ndarray) -> np.ndarray:
         raw = np.array(raw, dtype=np.float64)  # Meta-World's policies shift the handle in the array they get
-        hand, handle = raw[:3], raw[4:7].copy()
+        hand, handle = raw[:3], raw[4:7]
         if hand[0] >= handle[0] - FRONT:
             return np.asarray(self.base.get_action(raw), dtype=np.float64)
         action = np.empty(4)
