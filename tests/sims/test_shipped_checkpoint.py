@@ -117,22 +117,26 @@ def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("task", "floor"), [("push", 0.8), ("pickplace", 0.9)])
-def test_shipped_pixel_planner_survives_a_knocked_camera(task, floor):
+@pytest.mark.parametrize(("task", "floors"), [("push", {"camera": 0.8}),
+                                              ("pickplace", {"camera": 0.9, "displace": 0.8})])  # fmt: skip
+def test_shipped_pixel_planner_survives_a_knocked_camera(task, floors):
     """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
     taken before: the estimators, fine-tuned on knocked-camera demonstrations with random
     shifts, still place the block or cube (choice seeds 1000-1009: Push 9 of 10, as the shorter
     fine-tune before it, the first fit 7 of 10 and 8 with today's heads; PickPlace 10 of 10,
     fine-tuned without the shifts 8 of 10. Report seeds: Push 0.98 against the first fit's 0.62,
-    PickPlace 0.96 against 0.60)."""
+    PickPlace 1.00 against 0.60). PickPlace's cube moved 5 cm at 2.0 s too: its estimator
+    fitted with recoveries from a displaced cube (9 of these 10; 0.92 of the 50 choice seeds,
+    0.88 of the report seeds, 0.83 for the fit without them)."""
     from sims.bench.robust import bench_robust
     from sims.core.drivers import shipped_checkpoint
 
-    result = bench_robust(task, "planner", "velocity", shipped_checkpoint(task, "pixels"), "camera", episodes=10,
-                          seed=1000, progress=False, latency_ms=4.0)  # fmt: skip
-    knocked = result["disturbances"]["camera"]
-    assert knocked["success_rate"] >= floor, knocked["failed_seeds"]
-    assert knocked["limit_violations"] == 0 and knocked["faults"] == 0 and knocked["diverged"] == 0
+    result = bench_robust(task, "planner", "velocity", shipped_checkpoint(task, "pixels"), ",".join(floors),
+                          episodes=10, seed=1000, progress=False, latency_ms=4.0)  # fmt: skip
+    for family, floor in floors.items():
+        run_ = result["disturbances"][family]
+        assert run_["success_rate"] >= floor, (family, run_["failed_seeds"])
+        assert run_["limit_violations"] == 0 and run_["faults"] == 0 and run_["diverged"] == 0, family
 
 
 def test_bench_replan_times_every_shipped_head_from_a_real_observation():
