@@ -119,7 +119,7 @@ def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
 @pytest.mark.slow
 @pytest.mark.parametrize(("task", "floors"), [("push", {"camera": 0.8}),
                                               ("pickplace", {"camera": 0.9, "displace": 0.8})])  # fmt: skip
-def test_shipped_pixel_planner_survives_a_knocked_camera(task, floors):
+def test_shipped_pixel_planner_survives_a_knocked_camera_and_a_moved_cube(task, floors):
     """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
     taken before: the estimators, fine-tuned on knocked-camera demonstrations with random
     shifts, still place the block or cube (choice seeds 1000-1009: Push 9 of 10, as the shorter
@@ -134,9 +134,9 @@ def test_shipped_pixel_planner_survives_a_knocked_camera(task, floors):
     result = bench_robust(task, "planner", "velocity", shipped_checkpoint(task, "pixels"), ",".join(floors),
                           episodes=10, seed=1000, progress=False, latency_ms=4.0)  # fmt: skip
     for family, floor in floors.items():
-        run_ = result["disturbances"][family]
-        assert run_["success_rate"] >= floor, (family, run_["failed_seeds"])
-        assert run_["limit_violations"] == 0 and run_["faults"] == 0 and run_["diverged"] == 0, family
+        measured = result["disturbances"][family]
+        assert measured["success_rate"] >= floor, (family, measured["failed_seeds"])
+        assert measured["limit_violations"] == 0 and measured["faults"] == 0 and measured["diverged"] == 0, family
 
 
 def test_bench_replan_times_every_shipped_head_from_a_real_observation():
