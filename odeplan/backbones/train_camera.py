@@ -51,13 +51,15 @@ def _teacher_state(teacher: Path) -> tuple[dict[str, Any], StateBackbone]:
 
 def camera_samples(
     files: Sequence[str | Path], state: StateBackbone, image_key: str = IMAGE_KEY
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(frames (F, H, W, 3) uint8, tokens (F, C), episode index (F,), first-frame index (F,)) of
-    every frame of every episode, each episode's goal image appended to it (its last row)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(frames (F, H, W, 3) uint8, tokens (F, C), episode index (F,), first-frame index (F,),
+    goal-image mask (F,)) of every frame of every episode, each episode's goal image appended
+    to it (its last row)."""
     frames: list[np.ndarray] = []
     tokens: list[np.ndarray] = []
     episode: list[np.ndarray] = []
     first: list[np.ndarray] = []
+    goal: list[np.ndarray] = []
     count = 0
     for path in files:
         for ep in EpisodeReader(path).episodes():
@@ -67,11 +69,12 @@ def camera_samples(
             if image_key in ep.goal:
                 views.append((ep.goal[image_key][None], state.encode(ep.goal).reshape(1, -1).numpy()))
             start = int(sum(len(f) for f in frames))
-            for f, t in views:
+            for view, (f, t) in enumerate(views):
                 frames.append(f)
                 tokens.append(t)
                 episode.append(np.full(len(f), count))
                 first.append(np.full(len(f), start))
+                goal.append(np.full(len(f), view == 1))
             count += 1
     if not frames:
         raise UsageError(f"no episodes in {list(map(str, files))}")
@@ -79,7 +82,7 @@ def camera_samples(
     if len(sizes) != 1 or next(iter(sizes))[0] != next(iter(sizes))[1]:
         raise UsageError(f"frames must be square and of one size across the files, got {sorted(sizes)}")
     return np.concatenate(frames), np.concatenate(tokens).astype(np.float32), np.concatenate(episode), \
-        np.concatenate(first)  # fmt: skip
+        np.concatenate(first), np.concatenate(goal)  # fmt: skip
 
 
 def _augment(frames: torch.Tensor, rng: np.random.Generator, shift: int, brightness: float) -> torch.Tensor:
@@ -125,7 +128,7 @@ def train_camera(
         periodic = start_from.config.periodic
     if steps < 0 or (steps == 0 and start_from is None):
         raise UsageError(f"steps must be ≥ 1 (0 only with --init, which then just rebases), got {steps}")
-    frames, tokens, episode, first = camera_samples(data, state, image_key)
+    frames, tokens, episode, first, _ = camera_samples(data, state, image_key)
     held = episode % 10 == 9 if episode.max() >= 9 else episode == episode.max()  # every tenth, at least one
     train_idx, test_idx = np.flatnonzero(~held), np.flatnonzero(held)
     proprio = np.setdiff1d(np.arange(tokens.shape[1]), dims)
@@ -209,6 +212,16 @@ def camera_tokens(net: ObjectEstimator, frames: np.ndarray, tokens: np.ndarray, 
     return cam
 
 
+def wrapped_error(guess: np.ndarray, truth: np.ndarray, periodic: Sequence[tuple[int, int]]) -> np.ndarray:
+    """``guess − truth`` (N, D), each periodic column i (repeating every 2π/k) wrapped into
+    [−π/k, π/k)."""
+    err = guess - truth
+    for i, k in periodic:
+        period = 2 * np.pi / k
+        err[:, i] = (err[:, i] + period / 2) % period - period / 2
+    return err
+
+
 def held_out_errors(
     dims: list[int], state: StateBackbone, cam: np.ndarray, tokens: np.ndarray, first: np.ndarray, idx: np.ndarray,
     periodic: Sequence[tuple[int, int]],
@@ -220,11 +233,7 @@ def held_out_errors(
     truth, guess, copy = phys(tokens[idx][:, dims]), phys(cam[idx][:, dims]), phys(tokens[first[idx]][:, dims])
 
     def rms(a: np.ndarray) -> list[float]:
-        err = a - truth
-        for i, k in periodic:
-            period = 2 * np.pi / k
-            err[:, i] = (err[:, i] + period / 2) % period - period / 2
-        return [float(v) for v in np.sqrt(np.mean(err**2, axis=0))]
+        return [float(v) for v in np.sqrt(np.mean(wrapped_error(a, truth, periodic) ** 2, axis=0))]
 
     return {"object_dims": dims, "rms_error": rms(guess), "rms_error_copy_first_frame": rms(copy),
             "token_mse": float(np.mean((cam[idx][:, dims] - tokens[idx][:, dims]) ** 2))}  # fmt: skip

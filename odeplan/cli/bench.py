@@ -25,6 +25,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _bench_envs(args)
     if args.what == "compare":
         return _bench_compare(args)
+    if args.what == "camera":
+        return _bench_camera(args)
     if args.what == "tracker":
         result = bench.bench_tracker(steps=args.steps, repeats=args.repeats, progress=not args.quiet)
         rows = [
@@ -96,6 +98,37 @@ def _bench_robust(args: argparse.Namespace) -> int:
                        "faults", "diverged", "missed deadlines"]))  # fmt: skip
     write_json(args.json, result)
     return 0
+
+
+def _bench_camera(args: argparse.Namespace) -> int:
+    from odeplan.bench_camera import bench_camera
+
+    if args.checkpoint is None or args.data is None:
+        raise UsageError("bench camera needs --checkpoint CK (a camera checkpoint) and --data F[,G] (episodes "
+                         "recorded with frames of its size)")  # fmt: skip
+    result = bench_camera(args.checkpoint, args.data.split(","), seed=args.seed, progress=not args.quiet)
+    print(camera_tables(result))
+    write_json(args.json, result)
+    return 0
+
+
+def camera_tables(result: dict[str, Any]) -> str:
+    """The printed form of ``bench_camera``'s result: errors ×1000 (mm for metres, mrad for radians)."""
+    names = result["object_dims"]
+    fmt = lambda v: "" if v is None else " / ".join(f"{1000 * x:.1f}" for x in v)  # noqa: E731
+    rows = [[name, s["frames"], fmt(s["rms"]), fmt(s["bias"]), fmt(s["copy_first_frame_rms"])]
+            for name, s in result["situations"].items()]  # fmt: skip
+    rows += [[f"{p['kind']} {p['amount']:+g}", p["frames"], fmt(p["rms"]), fmt(p["bias"]), ""]
+             for p in result["perturbed"]]  # fmt: skip
+    head = f"{result['checkpoint']} on {result['episodes']} episodes ({result['frames']} frames); " \
+           f"{', '.join(names)} ×1000 (mm, mrad)"  # fmt: skip
+    out = [head, table(rows, ["frames", "count", "RMS", "bias", "RMS holding the first frame"])]
+    pred = result.get("prediction_16")
+    if pred:
+        out.append(f"teacher's 16-frame prediction, normalised state MSE over {pred['starts']} starts: from the camera "
+                   f"{pred['camera']:.4f}, from the true state {pred['state']:.4f}, holding the camera's start "
+                   f"{pred['copy_camera']:.4f}")  # fmt: skip
+    return "\n".join(out)
 
 
 def _bench_compare(args: argparse.Namespace) -> int:

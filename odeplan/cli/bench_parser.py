@@ -25,10 +25,10 @@ from odeplan.cli.bench import cmd_bench
 
 def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
     """``odeplan bench WHAT [options]`` on the subparsers ``sub``; returns its parser."""
-    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust, envs; "
-                       "compare: two robust runs")  # fmt: skip
+    p = sub.add_parser("bench", help="benchmarks: tracker, sim, experts, world-model, replan, suite, robust, envs, "
+                       "camera; compare: two robust runs")  # fmt: skip
     p.add_argument("what", choices=("tracker", "sim", "experts", "world-model", "replan", "suite", "robust", "envs",
-                                    "compare"))  # fmt: skip
+                                    "camera", "compare"))  # fmt: skip
     p.add_argument("--runs", type=str_pair, default=None, help="compare: A.json,B.json of bench robust (A − B)")
     p.add_argument("--task", type=task_name, default=None,
                    help="sim: the task (push); experts: one task; replan, robust: the task (push)")  # fmt: skip
@@ -54,9 +54,13 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=20.0, help="sim: simulated seconds")
     p.add_argument("--seeds", type=positive_int, default=100, help="experts: seeds per task")
     p.add_argument("--size", choices=("ci", "default"), default="ci", help="world-model: training budget; replan: grid")
-    p.add_argument("--checkpoint", default=None, help="replan: checkpoint of the closed-loop figure (default: shipped)")
+    p.add_argument("--checkpoint", default=None,
+                   help="replan: checkpoint of the closed-loop figure (default: shipped); camera: the camera "
+                   "checkpoint")  # fmt: skip
     p.add_argument("--obs", choices=("state", "pixels"), default="state", help="robust, replan, envs: " + OBS_HELP)
-    p.add_argument("--data", default=None, help="world-model: demonstrations (default: collect Push)")
+    p.add_argument("--data", default=None,
+                   help="world-model: demonstrations (default: collect Push); camera: episodes with frames, "
+                   "comma-separated files")  # fmt: skip
     p.add_argument("--backbone", default=None, help="world-model: an image backbone folder (pixels; needs --data)")
     p.add_argument("--lr", type=positive_float, default=None, help="world-model (1e-4), suite (1e-3): peak lr")
     p.add_argument("--train-seeds", type=int_list, default=(0, 1, 2), help="world-model: training seeds (0,1,2)")

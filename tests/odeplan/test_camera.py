@@ -269,3 +269,47 @@ def test_shipped_camera_checkpoints_run_their_teachers_current_world_model_and_h
             if name == "in_std":
                 tensor = torch.where(tensor <= CONSTANT_STD * (1 + 1e-4), torch.ones_like(tensor), tensor)
             assert torch.equal(have[name], tensor), f"{camera.name}/{part}: {name} is not {teacher.name}'s"
+
+
+def test_bench_camera_gives_the_estimators_error_per_situation_in_metres(camera_checkpoint, tmp_path, capsys):
+    """The benchmark's errors match the same errors computed from the observations through the
+    loaded world model (yaw wrapped by its 90° symmetry); the situations split the episode frames."""
+    from odeplan.bench_camera import bench_camera, shifted
+    from odeplan.cli import main
+    from odeplan.data import EpisodeReader
+    from odeplan.world import ODEWorld
+
+    ck, data = camera_checkpoint / "ck", camera_checkpoint / "push.hdf5"
+    result = bench_camera(ck, [data], shifts=(3,), progress=False)
+    backbone = ODEWorld.load(ck / "world").backbone
+    dims = backbone.object_dims
+    frames, goals = [], []
+    for ep in EpisodeReader(data).episodes():
+        for obs, out in ((ep.obs, frames), ({k: v[None] for k, v in ep.goal.items()}, goals)):
+            est = backbone.encode(obs)[:, 0].numpy()[:, dims] * backbone.std[dims] + backbone.mean[dims]
+            err = est - obs["object_state"]
+            err[:, 3] = (err[:, 3] + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            out.append(err)
+    rms = lambda errs: np.sqrt(np.mean(np.concatenate(errs) ** 2, axis=0))  # noqa: E731
+    s = result["situations"]
+    np.testing.assert_allclose(s["goal_image"]["rms"], rms(goals), rtol=1e-3, atol=1e-6)
+    parts = ("hand_near_object", "object_lifted", "object_clear")
+    assert sum(s[p]["frames"] for p in parts) == len(np.concatenate(frames)) == s["all"]["frames"] - len(goals)
+    pooled = np.sqrt(sum(s[p]["frames"] * np.square(s[p]["rms"]) for p in parts if s[p]["frames"]) /
+                     len(np.concatenate(frames)))  # fmt: skip
+    np.testing.assert_allclose(pooled, rms(frames), rtol=1e-3, atol=1e-6)
+    assert s["hand_near_object"]["frames"] > 0  # the expert pushes: its hand is beside the block
+    assert s["all"]["copy_first_frame_rms"][0] > 0.0 and s["all"]["copy_first_frame_rms"][4] == 0.0  # the target stays
+    assert [p["kind"] for p in result["perturbed"]] == ["brightness", "brightness", "shift_px"]
+    assert np.isfinite(result["prediction_16"]["camera"]) and result["prediction_16"]["starts"] > 0
+    # a frame shifted by 3 pixels carries its content 3 pixels along
+    dot = np.zeros((1, 32, 32, 3), np.uint8)
+    dot[0, 16, 16] = 255
+    y, x = np.argwhere(shifted(dot, 3, np.random.default_rng(0))[0, :, :, 0])[0]
+    assert 2.5 <= np.hypot(y - 16, x - 16) <= 3.5
+    # the command prints the table and writes the JSON; a state checkpoint is refused by name
+    out = tmp_path / "camera.json"
+    assert main(["bench", "camera", "--checkpoint", str(ck), "--data", str(data), "--quiet", "--json", str(out)]) == 0
+    assert "hand_near_object" in capsys.readouterr().out and json.loads(out.read_text())["frames"] == s["all"]["frames"]
+    assert main(["bench", "camera", "--checkpoint", str(SHIPPED_PUSH), "--data", str(data), "--quiet"]) == 2
+    assert "not camera frames" in capsys.readouterr().err
