@@ -5,20 +5,13 @@ read off the frame (``odeplan.backbones.camera``). Its closed-loop failures foll
 estimator's errors, and those are not spread evenly: a frame in which the hand is beside
 the object, or holds it, is where an estimator fitted on demonstrations puts the object in
 the hand. This benchmark gives, on recorded episodes (the simulator's poses are the truth),
-the error of each object dimension in the observation's own units, split by situation:
-
-- ``hand_near_object``: the object on the table (within 1 cm of its height in the episode's
-  first frame) and the hand within 5 cm of it horizontally and under 8 cm above it;
-- ``object_lifted``: the object more than 1 cm above that height;
-- ``object_clear``: the other frames of the episodes;
-- ``goal_image``: each episode's goal image;
-
-with the bias (mean error) beside the RMS, against holding the episode's first frame's
-pose (a model that never looks again). The moved object's position is the first three
-entries of ``object_state`` (every Panda task). The same frames are then scored brighter
-and darker and shifted by whole pixels (what a knocked camera does, to first order), and
-the teacher's world model predicts 16 frames ahead from the camera's tokens, from the true
-state's, and by copying the start.
+the error of each object dimension in the observation's own units, with its bias (mean
+error), per situation (the hand beside the object, the object lifted, the object clear of
+the hand, the goal images; ``odeplan.backbones.camera_errors``), against holding the
+episode's first frame's pose (a model that never looks again). The same frames are then
+scored brighter and darker and shifted by whole pixels (what a knocked camera does, to
+first order), and the teacher's world model predicts 16 frames ahead from the camera's
+tokens, from the true state's, and by copying the start.
 """
 
 from __future__ import annotations
@@ -32,13 +25,9 @@ import numpy as np
 from tqdm import tqdm
 
 from odeplan.backbones.camera import CameraStateBackbone, load_camera_backbone
-from odeplan.backbones.train_camera import camera_samples, camera_tokens, prediction_errors, wrapped_error
+from odeplan.backbones.camera_errors import error_summary, situation_errors, wrapped_error
+from odeplan.backbones.train_camera import camera_samples, camera_tokens, prediction_errors
 from odeplan.exceptions import UsageError
-
-SITUATIONS = ("all", "hand_near_object", "object_lifted", "object_clear", "goal_image")
-LIFTED_M = 0.01  # above its first frame's height: off the table
-NEAR_XY_M = 0.05  # the hand this close to the object, horizontally ...
-NEAR_Z_M = 0.08  # ... and at most this far above it
 
 
 def load_camera_checkpoint(checkpoint: str | Path) -> CameraStateBackbone:
@@ -52,26 +41,6 @@ def load_camera_checkpoint(checkpoint: str | Path) -> CameraStateBackbone:
         raise UsageError(f"{checkpoint} reads {recorded.get('kind')!r}, not camera frames: bench camera takes a camera "
                          "checkpoint (odeplan train-camera's --out)")  # fmt: skip
     return load_camera_backbone(recorded, world_dir)
-
-
-def situations(backbone: CameraStateBackbone, tokens: np.ndarray, first: np.ndarray, goal: np.ndarray
-               ) -> dict[str, np.ndarray]:  # fmt: skip
-    """Row masks of ``SITUATIONS`` for state tokens ``tokens`` (rows of episodes starting at
-    ``first``; ``goal`` marks the goal images). Without an end effector and an object position in
-    the state, only ``all`` and ``goal_image``."""
-    groups = backbone.groups()
-    masks = {"all": np.ones(len(tokens), bool), "goal_image": goal.copy()}
-    obj, ee = groups.get("object_state"), groups.get("ee_pos")
-    if obj is None or ee is None or obj.stop - obj.start < 3:
-        return masks
-    phys = tokens * backbone.std + backbone.mean
-    pos, hand = phys[:, obj.start : obj.start + 3], phys[:, ee.start : ee.start + 3]
-    lifted = pos[:, 2] > pos[first, 2] + LIFTED_M
-    near = (np.linalg.norm(hand[:, :2] - pos[:, :2], axis=1) < NEAR_XY_M) & (hand[:, 2] - pos[:, 2] < NEAR_Z_M)
-    masks["hand_near_object"] = ~goal & ~lifted & near
-    masks["object_lifted"] = ~goal & lifted
-    masks["object_clear"] = ~goal & ~lifted & ~near
-    return masks
 
 
 def shifted(frames: np.ndarray, pixels: int, rng: np.random.Generator) -> np.ndarray:
@@ -92,13 +61,6 @@ def shifted(frames: np.ndarray, pixels: int, rng: np.random.Generator) -> np.nda
 def brightened(frames: np.ndarray, share: float) -> np.ndarray:
     """Frames offset by ``share`` of full scale (as the ``brightness`` disturbance does)."""
     return np.clip(frames.astype(np.float64) + 255.0 * share, 0, 255).astype(np.uint8)
-
-
-def _errors(err: np.ndarray) -> dict[str, Any]:
-    if len(err) == 0:
-        return {"frames": 0, "rms": None, "bias": None}
-    return {"frames": len(err), "rms": [float(v) for v in np.sqrt(np.mean(err**2, axis=0))],
-            "bias": [float(v) for v in np.mean(err, axis=0)]}  # fmt: skip
 
 
 def bench_camera(
@@ -130,21 +92,18 @@ def bench_camera(
     rng = np.random.default_rng(seed)
     variants = [("brightness", b) for b in brightness] + [("shift_px", s) for s in shifts]
     bar = tqdm(total=1 + len(variants), desc="bench camera", disable=not progress)
-    cam, err = error(frames)
+    cam = error(frames)[0]
     bar.update()
-    masks = situations(backbone, tokens, first, goal)
-    copy = wrapped_error(truth[first], truth, periodic)
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint), "data": [str(d) for d in data], "episodes": int(episode.max()) + 1,
         "frames": len(tokens), "image_size": backbone.image_size, "object_dims": names,
         "units": "the observation's own (m; rad for angles, wrapped by their symmetry)",
-        "situations": {name: {**_errors(err[m]), "copy_first_frame_rms": _errors(copy[m])["rms"]}
-                       for name, m in masks.items()},
+        "situations": situation_errors(state, dims, periodic, cam, tokens, first, goal),
     }  # fmt: skip
     result["perturbed"] = []
     for kind, amount in variants:
         images = brightened(frames, float(amount)) if kind == "brightness" else shifted(frames, int(amount), rng)
-        result["perturbed"].append({"kind": kind, "amount": amount, **_errors(error(images)[1])})
+        result["perturbed"].append({"kind": kind, "amount": amount, **error_summary(error(images)[1])})
         bar.update()
     bar.close()
     if goal.sum() == episode.max() + 1:  # every episode has its goal image, the prediction's goal

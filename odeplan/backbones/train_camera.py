@@ -33,6 +33,7 @@ from odeplan.backbones.camera import (
     rebase_estimator,
     save_estimator,
 )  # fmt: skip
+from odeplan.backbones.camera_errors import situation_errors, wrapped_error
 from odeplan.backbones.state import StateBackbone
 from odeplan.data import IMAGE_KEY, EpisodeReader
 from odeplan.device import resolve_device
@@ -128,7 +129,7 @@ def train_camera(
         periodic = start_from.config.periodic
     if steps < 0 or (steps == 0 and start_from is None):
         raise UsageError(f"steps must be ≥ 1 (0 only with --init, which then just rebases), got {steps}")
-    frames, tokens, episode, first, _ = camera_samples(data, state, image_key)
+    frames, tokens, episode, first, goal = camera_samples(data, state, image_key)
     held = episode % 10 == 9 if episode.max() >= 9 else episode == episode.max()  # every tenth, at least one
     train_idx, test_idx = np.flatnonzero(~held), np.flatnonzero(held)
     proprio = np.setdiff1d(np.arange(tokens.shape[1]), dims)
@@ -180,6 +181,7 @@ def train_camera(
     net.eval().cpu()
     cam = camera_tokens(net, frames, tokens, test_idx)
     report = held_out_errors(list(dims), state, cam, tokens, first, test_idx, periodic)
+    report["situations"] = situation_errors(state, dims, periodic, cam, tokens, first, goal, test_idx)
     report["prediction_16_frames"] = prediction_errors(teacher / "world", cam, tokens, episode, test_idx)
     report.update(steps=steps, batch=batch, lr=lr, seed=seed, shift=shift, brightness=brightness, width=width,
                   keypoints=keypoints, reads_proprio=reads_proprio, frames_train=len(train_idx),
@@ -210,16 +212,6 @@ def camera_tokens(net: ObjectEstimator, frames: np.ndarray, tokens: np.ndarray, 
             est = net(torch.from_numpy(frames[chunk]), torch.from_numpy(tokens[chunk][:, proprio]))
             cam[chunk[:, None], dims] = est.numpy()
     return cam
-
-
-def wrapped_error(guess: np.ndarray, truth: np.ndarray, periodic: Sequence[tuple[int, int]]) -> np.ndarray:
-    """``guess − truth`` (N, D), each periodic column i (repeating every 2π/k) wrapped into
-    [−π/k, π/k)."""
-    err = guess - truth
-    for i, k in periodic:
-        period = 2 * np.pi / k
-        err[:, i] = (err[:, i] + period / 2) % period - period / 2
-    return err
 
 
 def held_out_errors(

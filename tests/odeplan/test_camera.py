@@ -302,6 +302,10 @@ def test_bench_camera_gives_the_estimators_error_per_situation_in_metres(camera_
     assert s["all"]["copy_first_frame_rms"][0] > 0.0 and s["all"]["copy_first_frame_rms"][4] == 0.0  # the target stays
     assert [p["kind"] for p in result["perturbed"]] == ["brightness", "brightness", "shift_px"]
     assert np.isfinite(result["prediction_16"]["camera"]) and result["prediction_16"]["starts"] > 0
+    # the fit's own report splits its held-out frames the same way, the pooled figure its overall one
+    report = json.loads((ck / "camera_report.json").read_text())
+    assert report["situations"]["all"]["frames"] == report["frames_held_out"]
+    np.testing.assert_allclose(report["situations"]["all"]["rms"], report["rms_error"], rtol=1e-5)
     # a frame shifted by 3 pixels carries its content 3 pixels along
     dot = np.zeros((1, 32, 32, 3), np.uint8)
     dot[0, 16, 16] = 255
