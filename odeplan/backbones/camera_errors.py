@@ -55,7 +55,7 @@ def situation_masks(state: StateBackbone, tokens: np.ndarray, first: np.ndarray,
     masks["hand_near_object"] = other & ~lifted & near
     masks["object_lifted"] = other & lifted
     masks["object_clear"] = other & ~lifted & ~near
-    return masks
+    return {name: masks[name] for name in SITUATIONS}
 
 
 def error_summary(err: np.ndarray) -> dict[str, Any]:

@@ -122,7 +122,7 @@ def camera_tables(result: dict[str, Any]) -> str:
              for p in result["perturbed"]]  # fmt: skip
     head = f"{result['checkpoint']} on {result['episodes']} episodes ({result['frames']} frames); " \
            f"{', '.join(names)} ×1000 (mm, mrad)"  # fmt: skip
-    out = [head, table(rows, ["frames", "count", "RMS", "bias", "RMS holding the first frame"])]
+    out = [head, table(rows, ["situation", "frames", "RMS", "bias", "RMS holding the first frame"])]
     pred = result.get("prediction_16")
     if pred:
         out.append(f"teacher's 16-frame prediction, normalised state MSE over {pred['starts']} starts: from the camera "

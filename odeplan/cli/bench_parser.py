@@ -33,7 +33,8 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--task", type=task_name, default=None,
                    help="sim: the task (push); experts: one task; replan, robust: the task (push)")  # fmt: skip
     p.add_argument("--policy", choices=("planner", "bc", "expert"), default="planner", help="robust: who drives")
-    p.add_argument("--seed", type=int, default=1000, help="robust: seed of the first episode")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="robust: seed of the first episode; camera: of the pixel shifts' directions")  # fmt: skip
     p.add_argument(
         "--disturbances",
         default=None,
