@@ -85,14 +85,14 @@ def bench_camera(
     rows = np.arange(len(tokens))
     truth = tokens[:, dims] * state.std[dims] + state.mean[dims]
 
-    def error(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def error(images: np.ndarray) -> np.ndarray:
         cam = camera_tokens(net, images, tokens, rows)
-        return cam, wrapped_error(cam[:, dims] * state.std[dims] + state.mean[dims], truth, periodic)
+        return wrapped_error(cam[:, dims] * state.std[dims] + state.mean[dims], truth, periodic)
 
     rng = np.random.default_rng(seed)
     variants = [("brightness", b) for b in brightness] + [("shift_px", s) for s in shifts]
     bar = tqdm(total=1 + len(variants), desc="bench camera", disable=not progress)
-    cam = error(frames)[0]
+    cam = camera_tokens(net, frames, tokens, rows)  # the situations score it; perturbed frames below
     bar.update()
     result: dict[str, Any] = {
         "checkpoint": str(checkpoint), "data": [str(d) for d in data], "episodes": int(episode.max()) + 1,
@@ -103,7 +103,7 @@ def bench_camera(
     result["perturbed"] = []
     for kind, amount in variants:
         images = brightened(frames, float(amount)) if kind == "brightness" else shifted(frames, int(amount), rng)
-        result["perturbed"].append({"kind": kind, "amount": amount, **error_summary(error(images)[1])})
+        result["perturbed"].append({"kind": kind, "amount": amount, **error_summary(error(images))})
         bar.update()
     bar.close()
     if goal.sum() == episode.max() + 1:  # every episode has its goal image, the prediction's goal
