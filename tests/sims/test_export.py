@@ -21,7 +21,7 @@ def exported(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("onnx")
     checkpoint = shipped_checkpoint("push")
-    return {m: export_planner(checkpoint, m, folder / f"push_{m}.onnx") for m in ("velocity", "sequential")}
+    return {m: export_planner(checkpoint, m, folder / f"push_{m}.onnx") for m in ("velocity", "sequential", "bc")}
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +47,13 @@ def _stack(items):
     return {k: np.stack([x[k] for x in items]) for k in items[0]}
 
 
-@pytest.mark.parametrize("mode", ["velocity", "sequential"])
+@pytest.mark.parametrize("mode", ["velocity", "sequential", "bc"])
 def test_onnx_runtime_gives_torchs_targets_on_held_out_observations(exported, held_out, mode):
     from odeplan.runtime import OnnxPlanner
 
     checkpoint = shipped_checkpoint("push")
-    torch_planner = Planner.load(checkpoint / "world", checkpoint / f"idm-{mode}")
+    head = checkpoint / ("bc" if mode == "bc" else f"idm-{mode}")
+    torch_planner = Planner.load(checkpoint / "world", head)
     onnx_planner = OnnxPlanner(exported[mode])
     observations, goals = held_out
     batched = onnx_planner.plan(_stack(observations), _stack(goals))
@@ -73,7 +74,7 @@ def test_onnx_runtime_gives_torchs_targets_on_held_out_observations(exported, he
     if mode != "velocity":
         return
     # the torch planner with ONNX Runtime computing its plans
-    backend = Planner.load(checkpoint / "world", checkpoint / f"idm-{mode}", backend="onnxruntime")
+    backend = Planner.load(checkpoint / "world", head, backend="onnxruntime")
     np.testing.assert_allclose(backend.plan(_stack(observations), _stack(goals)).targets, expected.targets,
                                atol=1e-4, rtol=0)  # fmt: skip
 
