@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -238,15 +238,39 @@ def after_handover(src: str | Path, out: str | Path, min_frames: int = 20) -> in
     re-timed to start at 0, into ``out``; episodes with fewer than ``min_frames`` frames left
     are dropped. Before the handover the frames hold the expert's labels at the learner's
     states (DAgger's); after it, the expert's own recovery from them. Returns the count."""
-    if Path(out).exists():
-        raise SimConfigError(f"{out} exists: after_handover writes a new file")
     reader = EpisodeReader(src)
     window = (reader.env_args.get("labelled") or {}).get("takeover_s")
     if window is None:
         raise SimConfigError(f"{src} was not recorded with collect --takeover: no handover to cut at")
-    writer = EpisodeWriter(out, {**reader.env_args, "after_handover": True}, reader.problem_info)
+    return _cut(reader, out, "after_handover", lambda ep: takeover_time(ep.seed, tuple(window)), "left", min_frames)
+
+
+def after_goal_moved(src: str | Path, out: str | Path, min_frames: int = 20) -> int:
+    """The episodes of a ``collect --disturbances goal`` file from the first frame after the
+    goal moved on, each re-timed to start at 0, into ``out`` (fewer than ``min_frames`` frames
+    left: dropped). A file records one goal per episode, where the expert ended; before the
+    move the expert was heading for the old one, so those frames pair the recorded goal with
+    motion toward another, and the goal position in the observed state jumps at the move.
+    Returns the count."""
+    reader = EpisodeReader(src)
+    moved = [d for d in reader.env_args.get("disturbances") or [] if d.get("name") == "goal"]
+    if not moved:
+        raise SimConfigError(f"{src} was not recorded with collect --disturbances goal: no move to cut at")
+    after = float(moved[0]["at_s"]) + 1e-6  # the frame at the move itself (recorded as 1.500000000000001 s) goes too
+    return _cut(reader, out, "after_goal_moved", lambda ep: after, "right", min_frames)
+
+
+def _cut(
+    reader: EpisodeReader, out: str | Path, tag: str, start: Callable[[Any], float], side: Literal["left", "right"],
+    min_frames: int,
+) -> int:  # fmt: skip
+    """Every episode of ``reader`` from its first frame at (``side`` 'left') or after ('right')
+    the time ``start(episode)`` [s] on, re-timed to start at 0, into the new file ``out``."""
+    if Path(out).exists():
+        raise SimConfigError(f"{out} exists: {tag} writes a new file")
+    writer = EpisodeWriter(out, {**reader.env_args, tag: True}, reader.problem_info)
     for ep in reader.episodes():
-        i = int(np.searchsorted(ep.timestamps, takeover_time(ep.seed, tuple(window))))  # first t >= handover
+        i = int(np.searchsorted(ep.timestamps, start(ep), side=side))
         if len(ep) - i >= min_frames:
             writer.add(dataclasses.replace(
                 ep, obs={k: v[i:] for k, v in ep.obs.items()}, actions=ep.actions[i:], rewards=ep.rewards[i:],

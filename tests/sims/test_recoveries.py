@@ -9,7 +9,7 @@ from odeplan.data import EpisodeReader
 from sims.exceptions import SimConfigError
 from sims.panda.experts import make_expert
 from sims.panda.loop_env import PandaLoop
-from sims.runs import after_handover, collect
+from sims.runs import after_goal_moved, after_handover, collect
 
 
 def _assert_expert_labels(task: str, episode) -> None:
@@ -100,6 +100,29 @@ def test_the_expert_taking_over_finishes_what_the_learnt_policy_started(tmp_path
         after_handover(tmp_path / "learner.hdf5", tmp_path / "nothing.hdf5")
     with pytest.raises(SimConfigError, match="exists"):  # never appended to
         after_handover(tmp_path / "taken.hdf5", tmp_path / "post.hdf5")
+
+
+def test_goal_moved_demonstrations_keep_only_the_frames_that_head_for_the_recorded_goal(tmp_path):
+    """Before the move the expert heads for the old goal while the file records the new one, and
+    the goal position in the observed state jumps at the move: ``after_goal_moved`` keeps the
+    frames after it, re-timed to start at 0."""
+    collect("push", 2, tmp_path / "moved.hdf5", image_size=0, seed=20011, progress=False, disturbances="goal")
+    collect("push", 1, tmp_path / "plain.hdf5", image_size=0, seed=20011, progress=False)
+    assert after_goal_moved(tmp_path / "moved.hdf5", tmp_path / "after.hdf5") == 2
+    moved, after = (EpisodeReader(tmp_path / f"{n}.hdf5").episodes() for n in ("moved", "after"))
+    for ep, cut in zip(moved, after, strict=True):
+        target = ep.obs["object_state"][:, 4:6]  # the goal region's centre as the state shows it
+        first = int(np.sum(ep.timestamps <= 1.5 + 1e-6))
+        assert np.abs(target[: first - 1] - ep.goal["object_state"][4:6]).max() > 0.03  # the old goal before
+        assert len(cut) == len(ep) - first and cut.timestamps[0] == 0.0
+        np.testing.assert_array_equal(cut.obs["object_state"][:, 4:6], np.broadcast_to(ep.goal["object_state"][4:6],
+                                                                                       (len(cut), 2)))  # fmt: skip
+        np.testing.assert_array_equal(cut.actions, ep.actions[first:])
+        np.testing.assert_allclose(cut.timestamps, ep.timestamps[first:] - ep.timestamps[first])
+    with pytest.raises(SimConfigError, match="not recorded with collect --disturbances goal"):
+        after_goal_moved(tmp_path / "plain.hdf5", tmp_path / "nothing.hdf5")
+    with pytest.raises(SimConfigError, match="exists"):
+        after_goal_moved(tmp_path / "moved.hdf5", tmp_path / "after.hdf5")
 
 
 def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
