@@ -104,7 +104,7 @@ def test_shipped_pusher_planner_follows_a_moved_goal():
 @pytest.mark.parametrize(("task", "floor"), [("push", 0.75), ("pickplace", 0.875)])
 def test_shipped_pixel_planner_succeeds_from_camera_frames(task, floor):
     """The shipped camera checkpoints: 96×96 frames and proprioception, no object pose read (over
-    50 choice seeds, velocity head: Push 0.96, PickPlace 1.00; 100 report seeds 0.98 and 1.00)."""
+    50 choice seeds, velocity head: Push 0.98, PickPlace 1.00; 100 report seeds 0.99 and 1.00)."""
     from sims.core.drivers import checkpoint_image_size, shipped_checkpoint
 
     checkpoint = shipped_checkpoint(task, "pixels")
@@ -123,8 +123,8 @@ def test_shipped_pixel_planner_survives_a_knocked_camera_and_a_moved_cube(task, 
     """The camera knocked 2 cm and 2° once per episode (the ``camera`` defaults), the goal image
     taken before: the estimators, fine-tuned on knocked-camera demonstrations with random
     shifts, still place the block or cube (choice seeds 1000-1009: Push 9 of 10, as the shorter
-    fine-tune before it, the first fit 7 of 10 and 8 with today's heads; PickPlace 10 of 10,
-    fine-tuned without the shifts 8 of 10. Report seeds: Push 0.98 against the first fit's 0.62,
+    fine-tune before it, the first fit 7 of 10 and 8 with the heads of then; PickPlace 10 of 10,
+    fine-tuned without the shifts 8 of 10. Report seeds: Push 0.99 against the first fit's 0.62,
     PickPlace 1.00 against 0.60). PickPlace's cube moved 5 cm at 2.0 s too: its estimator
     fitted with recoveries from a displaced cube (9 of these 10; 0.92 of the 50 choice seeds,
     0.88 of the report seeds, 0.83 for the fit without them)."""
