@@ -254,14 +254,26 @@ def test_shipped_camera_checkpoints_run_their_teachers_current_world_model_and_h
     """A camera checkpoint holds copies of its state teacher's networks. When the state
     checkpoint's heads are replaced, the copies must be too (they once lagged two generations:
     Push displaced 0.40 from frames against 0.94 from the state). Equal up to the inputs that
-    never varied, which the copies give unit std (``unamplify_constant_inputs``)."""
+    never varied, which the copies give unit std (``unamplify_constant_inputs``). A head of its
+    own (the manifest's ``own_heads``: trained on the teacher's world model and chosen on the
+    camera's choice seeds) names the teacher's head it was measured beside, so a change of the
+    teacher's head still fails here until the camera checkpoint is measured again."""
     from safetensors.torch import load_file
 
     from odeplan.backbones.train_camera import CONSTANT_STD
+    from odeplan.idm import world_hash
 
     root = Path(__file__).resolve().parents[2] / "odeplan" / "checkpoints"
     teacher, camera = root / f"{task}-state", root / f"{task}-pixels"
+    own = json.loads((camera / "manifest.json").read_text()).get("own_heads", {})
+    assert set(own) <= {"idm-sequential", "idm-velocity", "bc"}, own  # the world model is always the teacher's
     for part in ("world", "idm-sequential", "idm-velocity", "bc"):
+        if part in own:
+            config = json.loads((camera / part / "config.json").read_text())
+            assert own[part]["teacher_head"] == world_hash(teacher / part), f"{teacher.name}/{part} changed since"
+            assert own[part]["head"] == world_hash(camera / part), f"{camera.name}/{part} is not the one measured"
+            assert config["world_hash"] == world_hash(teacher / "world"), f"{camera.name}/{part}: another world"
+            continue
         want = load_file(str(teacher / part / "model.safetensors"))
         have = load_file(str(camera / part / "model.safetensors"))
         assert set(have) == set(want), part
