@@ -94,6 +94,33 @@ def torch_op_us(repeats: int = 300) -> float:
     return float(np.median(samples))
 
 
+def head_floor(idm: InverseDynamics, repeats: int = 1000) -> dict[str, float]:
+    """The least a backend can take for the head's own products at batch 1: its weights in MB
+    and the median [µs] of one pass of numpy's matrix-vector products over them (every member's
+    layers, with their biases; no activations, no standardisation). At batch 1 each weight is
+    read once per plan, so a head whose weights exceed the core's cache is bound by how fast
+    they stream in, and no graph runtime can do its products in much less than this."""
+    layers = [
+        (m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+        for member in idm.members
+        for m in member.modules()
+        if isinstance(m, torch.nn.Linear)
+    ]
+    depth = len(layers) // len(idm.members)
+    x = np.random.default_rng(0).normal(size=(1, idm.in_dim)).astype(np.float32)
+    samples = []
+    for k in range(repeats + 20):
+        start = time.perf_counter()
+        for first in range(0, len(layers), depth):
+            h = x
+            for w, b in layers[first : first + depth]:
+                h = h @ w + b
+        if k >= 20:  # warm-up, and the weights into whichever cache holds them
+            samples.append((time.perf_counter() - start) * 1e6)
+    mb = sum(w.nbytes + b.nbytes for w, b in layers) / 1e6
+    return {"head_weights_mb": mb, "head_floor_us": float(np.median(samples))}
+
+
 def time_planner(planner: Planner, obs: str, batch: int, repeats: int, decode: bool = False) -> dict[str, float]:
     """Median and p99 [ms] of each stage over ``repeats`` plans."""
     rng = np.random.default_rng(0)
@@ -285,8 +312,9 @@ def bench_checkpoint(
     """Every head of a trained checkpoint (``idm-<mode>/``, ``bc/``) timed on one thread by
     ``time_checkpoint_head`` from a real observation and goal of its task; with ``onnx``,
     each head exported and timed again on ONNX Runtime (``odeplan.runtime``, numpy only
-    around the graph; a camera checkpoint's estimator stays in torch), in the same run; and
-    ``torch_op_us``, the machine's cost of one small operation, to read the figures against."""
+    around the graph; a camera checkpoint's estimator stays in torch), in the same run;
+    ``torch_op_us``, the machine's cost of one small operation, to read the figures against;
+    and per head its ``head_floor`` (its weights' size and the time of their bare products)."""
     from tqdm import tqdm
 
     root = Path(checkpoint)
@@ -303,6 +331,7 @@ def bench_checkpoint(
         for head in tqdm(heads, desc="bench replan (checkpoint)", disable=not progress):
             planner = Planner.load(root / "world", root / head)
             out["heads"][head] = time_checkpoint_head(planner, observation, goal, batches, repeats)
+            out["heads"][head].update(head_floor(planner.idm))
             if onnx:
                 out["heads"][f"{head} (onnxruntime)"] = _time_onnx(root, head, observation, goal, batches, repeats)
     finally:

@@ -303,7 +303,11 @@ def checkpoint_table(result: dict[str, Any]) -> str:
     header = ["head", "batch", "encode ms", "integrate ms", "head ms", "plan p50 ms", "plan p99 ms",
               "outside networks", "replans/s", "step p50 / p99 ms"]  # fmt: skip
     machine = f", one small tensor operation here {result['torch_op_us']:.1f} µs" if "torch_op_us" in result else ""
-    return f"{result['checkpoint']} (one thread{machine})\n" + table(rows, header)
+    floors = [f"{head} {r['head_weights_mb']:.2f} MB, {r['head_floor_us']:.0f} µs"
+              for head, r in result["heads"].items() if "head_floor_us" in r]  # fmt: skip
+    note = ("\nhead weights and their bare matrix-vector products at batch 1 (numpy; the least a backend "
+            "takes for the head): " + "; ".join(floors)) if floors else ""  # fmt: skip
+    return f"{result['checkpoint']} (one thread{machine})\n" + table(rows, header) + note
 
 
 def _has_onnx() -> bool:

@@ -142,7 +142,10 @@ def test_shipped_pixel_planner_survives_a_knocked_camera_and_a_moved_cube(task, 
 def test_bench_replan_times_every_shipped_head_from_a_real_observation():
     """The figures themselves belong to ``odeplan bench replan``; here, that every head of the
     shipped Push checkpoint is timed per stage and batch, and that the numbers are coherent."""
+    from torch import nn
+
     from odeplan.bench_replan import bench_checkpoint
+    from odeplan.planner import Planner
     from sims import registry
     from sims.core.drivers import shipped_checkpoint
 
@@ -162,3 +165,7 @@ def test_bench_replan_times_every_shipped_head_from_a_real_observation():
             assert 0.0 <= row["outside_networks_share"] < 1.0
             assert row["replans_per_s"] == pytest.approx(1e3 * row["batch"] / row["total_ms_p50"])
         assert r["step_ms_p99"] >= r["step_ms_p50"] > 0
+        planner = Planner.load(shipped_checkpoint("push") / "world", shipped_checkpoint("push") / head)
+        weights = sum(m.weight.numel() + m.bias.numel() for m in planner.idm.modules() if isinstance(m, nn.Linear))
+        assert r["head_weights_mb"] == pytest.approx(4 * weights / 1e6), head  # every member's float32 layers
+        assert r["head_floor_us"] > 0
