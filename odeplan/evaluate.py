@@ -115,8 +115,11 @@ def drift_profile(
     every encoded latent has ≈ 0, the LayerNorm's eps aside); the state error the prediction
     would have were its latent exact, ‖g_dyn(f_dyn(s_k; s_0); s_0) − s_k‖² (``decode_floor_<k>``:
     what the encoder and decoder cost at that distance from the anchor, before integration);
-    and how well v_θ fits ż on the recorded frames (``field_fit``: ‖v − ż‖² / ‖ż‖², what L_v
-    trains, held out). Frames inside episodes only."""
+    the state error of the integrated latent decoded, at these anchors (``decoded_error_<k>``:
+    over ``latent_error_<k>`` it is how much state error the decoder makes of each unit of
+    latent error, which tells a model whose latent goes further wrong from one whose decoder
+    magnifies a like error more); and how well v_θ fits ż on the recorded frames
+    (``field_fit``: ‖v − ż‖² / ‖ż‖², what L_v trains, held out). Frames inside episodes only."""
     from odeplan.ptflow.loss import LossConfig, latent_velocity
     from odeplan.ptflow.targets import sg_derivative
 
@@ -143,6 +146,8 @@ def drift_profile(
                 acc.setdefault(f"latent_error_{k}", []).append(float(((z[k] - truth) ** 2).mean()))
                 floor = float(((model.decode(truth, s_0) - target) ** 2).mean())
                 acc.setdefault(f"decode_floor_{k}", []).append(floor)
+                decoded = float(((model.decode(z[k], s_0) - target) ** 2).mean())
+                acc.setdefault(f"decoded_error_{k}", []).append(decoded)
                 drift = (z[k].pow(2).mean(-1).sqrt() - 1).abs().mean()
                 acc.setdefault(f"latent_norm_drift_{k}", []).append(float(drift))
         later = np.minimum(anchors + rng.integers(0, kmax + 1, len(anchors)), t - 1)
@@ -155,6 +160,9 @@ def drift_profile(
             num += float(((v - z_dot.detach()) ** 2).sum())
             den += float((z_dot.detach() ** 2).sum())
     out = {k: float(np.mean(v)) for k, v in acc.items()}
+    for k in horizons:
+        if out.get(f"latent_error_{k}", 0.0) > 0:
+            out[f"decoder_gain_{k}"] = out[f"decoded_error_{k}"] / out[f"latent_error_{k}"]
     if den > 0:
         out["field_fit"] = num / den
     return out

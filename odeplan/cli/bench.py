@@ -264,11 +264,12 @@ def world_model_tables(result: dict[str, Any]) -> str:
         grows += [[f"{b} baseline", *(_pm(base.get(f"{b}_64/{g}")) for g in groups)] for b in ("copy", "goal")]
         parts.append(table(grows, ["MSE at 64 frames by group", *groups]))
     drift = ["field_fit", "latent_error_1", "latent_error_16", "latent_error_64", "latent_norm_drift_64",
-             "decode_floor_64"]  # fmt: skip
+             "decode_floor_64", "decoded_error_64", "decoder_gain_64"]  # fmt: skip
     drows = [[name, *(_pm(scores.get(c)) for c in drift)] for name, scores in test.items() if "field_fit" in scores]
     if drows:
         parts.append(table(drows, ["where it drifts (latent)", "‖v−ż‖²/‖ż‖²", "latent err 1", "latent err 16",
-                                   "latent err 64", "off the sphere @64", "exact-latent floor @64"]))  # fmt: skip
+                                   "latent err 64", "off the sphere @64", "exact-latent floor @64",
+                                   "decoded err @64", "state err per latent err @64"]))  # fmt: skip
     interpolators = ("interp_mse", "interp_bridge_mse", "linear_interp_mse", "interp_forward_mse", "hold_interp_mse")
     extra = {**{k: base.get(k) for k in ("backward_16", "backward_copy_16", "past_end_share_64")},
              **{k: test.get("odeworld_every_third", {}).get(k) for k in interpolators}}  # fmt: skip

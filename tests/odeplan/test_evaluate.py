@@ -199,18 +199,22 @@ def test_drift_profile_of_a_still_field_is_the_latent_change_and_it_explains_not
     assert out["latent_norm_drift_1"] < 1e-3 and out["latent_norm_drift_16"] < 1e-3  # the LayerNorm's eps only
     assert out["field_fit"] == pytest.approx(1.0, rel=1e-6)
     rng = np.random.default_rng(0)
-    expected, floors = [], []
+    expected, floors, held = [], [], []
     for states in episodes:
         anchors = rng.integers(1, states.shape[0] - 16, 4)
         with torch.inference_mode():
             s_0, target = torch.from_numpy(states[anchors]), torch.from_numpy(states[anchors + 16])
             move = world.model.encode(target, s_0) - world.model.encode(s_0, s_0)
             floors.append(float(((world.model.decode(world.model.encode(target, s_0), s_0) - target) ** 2).mean()))
+            held.append(float(((world.model.decode(world.model.encode(s_0, s_0), s_0) - target) ** 2).mean()))
         expected.append(float((move**2).mean()))
         rng.integers(0, 17, 4)  # the draw of the frames the field is scored on
     assert out["latent_error_16"] == pytest.approx(np.mean(expected), rel=1e-4) and out["latent_error_16"] > 1e-6
     # the untrained autoencoder's own error 16 frames from the anchor, whatever the field does
     assert out["decode_floor_16"] == pytest.approx(np.mean(floors), rel=1e-4) and out["decode_floor_16"] > 1e-3
+    # the still latent decoded is the anchor's own reconstruction, scored against the frame 16 on
+    assert out["decoded_error_16"] == pytest.approx(np.mean(held), rel=1e-4)
+    assert out["decoder_gain_16"] == pytest.approx(out["decoded_error_16"] / out["latent_error_16"])
 
 
 def test_a_prediction_that_diverges_scores_inf_and_loses_every_comparison(monkeypatch):
