@@ -98,8 +98,8 @@ def head_floor(idm: InverseDynamics, repeats: int = 1000) -> dict[str, float]:
     """The least a backend can take for the head's own products at batch 1: its weights in MB
     and the median [µs] of one pass of numpy's matrix-vector products over them (every member's
     layers, with their biases; no activations, no standardisation). At batch 1 each weight is
-    read once per plan, so a head whose weights exceed the core's cache is bound by how fast
-    they stream in, and no graph runtime can do its products in much less than this."""
+    read once per plan and used once, so the products are bound by how fast the weights stream
+    into the core, and no graph runtime does them in much less than this."""
     layers = [
         (m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
         for member in idm.members
