@@ -16,10 +16,10 @@ from sims.runs import run
 
 def run_demo(
     task: str = "push", episodes: int = 3, video: str | None = "runs/demo.mp4", seed: int = 1000,
-    checkpoint: str | None = None, progress: bool = True, mode: str = "velocity",
+    checkpoint: str | None = None, progress: bool = True, mode: str | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """``mode``: how the head reads the plan; the velocity-conditioned head measured best on
-    both shipped tasks (README), so the demo uses it."""
+    """``mode``: how the head reads the plan; by default the checkpoint's own, the one its
+    report-seed figures were measured with (``sims.core.drivers.checkpoint_mode``)."""
     import torch
 
     threads = torch.get_num_threads()

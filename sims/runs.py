@@ -21,6 +21,7 @@ from sims.core.drivers import (
     ExpertDriver,
     Labelled,
     checkpoint_image_size,
+    checkpoint_mode,
     checkpoint_obs,
     make_driver,
     shipped_checkpoint,
@@ -44,7 +45,7 @@ def default_checkpoint(task: str, obs: str = "state") -> Path:
 
 def run(
     task: str = "push", policy: str = "planner", episodes: int = 50, seed: int = 1000,
-    checkpoint: str | Path | None = None, mode: str = "sequential", video: str | None = None,
+    checkpoint: str | Path | None = None, mode: str | None = None, video: str | None = None,
     progress: bool = True, on_divergence: str = "fault", envs: int = 1, backend: str = "torch", gather: str = "auto",
     device: str = "cpu", **planner_kw: Any,
 ) -> dict[str, Any]:  # fmt: skip
@@ -53,12 +54,14 @@ def run(
     joint error in rad; Meta-World by its mocap: metres from the hand to its target).
     ``envs`` > 1: that many environments in worker processes, planned for in one batched call
     (``sims.core.vector``; ``gather``: 'all', 'ready' or 'auto', see ``VectorLoop``); ``backend``: the
-    planner's, 'torch' or 'onnxruntime'; ``device``: where its torch networks run."""
+    planner's, 'torch' or 'onnxruntime'; ``device``: where its torch networks run; ``mode``:
+    the planner's head, by default the checkpoint's own (``checkpoint_mode``)."""
     if policy not in POLICIES:
         raise SimConfigError(f"policy must be one of {POLICIES}, got {policy!r}")
     task = registry.check_task(task)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
+    mode = mode or checkpoint_mode(checkpoint)
     obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
     # Pixel models need the camera; so do videos, except the Panda's (its plan view renders its own).
     camera = obs_kind == "pixels" or (bool(video) and registry.suite_of(task).name != "panda")

@@ -44,3 +44,30 @@ def test_shipped_manifests_record_their_commit_and_commands_that_parse(manifest)
             code = shlex.split(command)[2]
             for module, name in re.findall(r"from (\S+) import (\w+)", code):
                 assert hasattr(__import__(module, fromlist=[name]), name), command
+
+
+@pytest.mark.parametrize("manifest", MANIFESTS, ids=lambda p: p.parent.name)
+def test_shipped_manifests_name_the_mode_their_figures_were_measured_with(manifest):
+    """``run``, ``demo`` and ``bench robust`` plan with the manifest's mode when none is named,
+    so it must be a head the folder holds and the one its report-seed figures used."""
+    from sims.core.drivers import checkpoint_mode
+
+    record = json.loads(manifest.read_text())
+    assert (manifest.parent / f"idm-{record['mode']}").is_dir(), record["mode"]
+    assert f"--mode {record['mode']}" in record["measured"], record["measured"][:200]
+    assert checkpoint_mode(manifest.parent) == record["mode"]
+
+
+def test_a_checkpoint_without_a_manifest_plans_with_velocity_or_its_only_head(tmp_path):
+    from sims.core.drivers import checkpoint_mode
+    from sims.exceptions import SimConfigError
+
+    (tmp_path / "idm-sequential").mkdir()
+    assert checkpoint_mode(tmp_path) == "sequential"
+    (tmp_path / "idm-velocity").mkdir()
+    assert checkpoint_mode(tmp_path) == "velocity"
+    (tmp_path / "manifest.json").write_text(json.dumps({"mode": "sequential"}))
+    assert checkpoint_mode(tmp_path) == "sequential"
+    (tmp_path / "manifest.json").write_text(json.dumps({"mode": "fast"}))
+    with pytest.raises(SimConfigError, match="'fast'"):
+        checkpoint_mode(tmp_path)

@@ -13,6 +13,7 @@ LATENCY_HELP = (
     "charge this many ms of compute to simulated time at every plan instead of the measured time, so "
     "the run gives the same results on any machine and load (default: measured)"
 )
+MODE_HELP = "the planner's head (default: the checkpoint's own, its manifest's mode; else velocity)"
 TASK_HELP = "push, pickplace, reach, drawer, metaworld:<task>-v3, metaworld-torque:<task>-v3 or gym:Pusher-v5"
 OBS_HELP = ("what the policy reads, choosing the shipped checkpoint: state (object poses from the simulator) or "
             "pixels (camera frames and proprioception)")  # fmt: skip

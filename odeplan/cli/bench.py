@@ -55,6 +55,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     from sims.bench.suite import bench_suite
 
     root = args.out or f"runs/{args.suite}"
+    args.mode = args.mode or "velocity"  # the suite's checkpoints are made here, with every head
     result = bench_suite(
         args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
         demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,

@@ -10,6 +10,7 @@ from odeplan.cli.args import (
     GATHER,
     GATHER_HELP,
     LATENCY_HELP,
+    MODE_HELP,
     OBS_HELP,
     count_list,
     int_list,
@@ -79,7 +80,8 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--tasks", default=None, help="suite: comma-separated tasks (default: all the suite's)")
     p.add_argument("--episodes", type=positive_int, default=50, help="suite: closed-loop episodes per policy")
-    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="suite: head")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default=None,
+                   help="suite: velocity by default; robust, envs: " + MODE_HELP)  # fmt: skip
     p.add_argument(
         "--prepare",
         choices=("ci", "default"),

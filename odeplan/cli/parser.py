@@ -13,6 +13,7 @@ from odeplan.cli.args import (
     GATHER,
     GATHER_HELP,
     LATENCY_HELP,
+    MODE_HELP,
     OBS_HELP,
     TASK_CHOICES,
     TASK_HELP,
@@ -275,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (demonstrations use 0…)")
     p.add_argument("--checkpoint", default=None, help="folder with world/, idm-<mode>/, bc/ (default: shipped)")
     p.add_argument("--obs", choices=("state", "pixels"), default="state", help=OBS_HELP)
-    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="sequential")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default=None, help=MODE_HELP)
     p.add_argument("--video", default=None, help="mp4: camera beside the current plan")
     p.add_argument("--latency-ms", type=nonnegative_float, default=None, help=LATENCY_HELP)
     p.add_argument("--envs", type=positive_int, default=1,
@@ -302,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--checkpoint", default=None, help="folder with world/ and idm-<mode>/ (default: shipped)")
     p.add_argument("--obs", choices=("state", "pixels"), default="state", help=OBS_HELP)
-    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity")
+    p.add_argument("--mode", choices=("sequential", "single", "velocity"), default=None, help=MODE_HELP)
     p.add_argument("--video", default="runs/demo.mp4")
     p.add_argument("--json", default="runs/demo.json")
     p.add_argument("--quiet", action="store_true")

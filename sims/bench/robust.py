@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from sims import registry
 from sims.core.disturbances import DEFAULT_SET, PIXEL_SET, Disturbance, NotApplicableError, make_disturbances
-from sims.core.drivers import POLICIES, checkpoint_image_size, checkpoint_obs, make_driver
+from sims.core.drivers import POLICIES, checkpoint_image_size, checkpoint_mode, checkpoint_obs, make_driver
 from sims.core.loop import EpisodeResult, run_episode, summarise
 from sims.core.video import write_video
 from sims.exceptions import SimConfigError
@@ -28,7 +28,7 @@ KEPT = ("success_rate", "time_to_success_s", "limit_violations", "faults", "dive
 
 
 def bench_robust(
-    task: str = "push", policy: str = "planner", mode: str = "velocity", checkpoint: str | Path | None = None,
+    task: str = "push", policy: str = "planner", mode: str | None = None, checkpoint: str | Path | None = None,
     disturbances: str | None = None, episodes: int = 50, seed: int = 1000, scale: float = 1.0,
     video_failures: str | Path | None = None, progress: bool = True, latency_ms: float | None = None,
     envs: int = 1, backend: str = "torch", gather: str = "auto",
@@ -37,7 +37,8 @@ def bench_robust(
     ``latency_ms``: charge that compute time to every plan instead of the measured one; ``envs``
     > 1: that many environments in worker processes, planned for in one batched call
     (``sims.core.vector``, ``gather`` as there); ``backend``: the planner's, 'torch' or
-    'onnxruntime'."""
+    'onnxruntime'; ``mode``: the planner's head, by default the checkpoint's own
+    (``checkpoint_mode``)."""
     from sims.runs import default_checkpoint
 
     if policy not in POLICIES:
@@ -45,6 +46,7 @@ def bench_robust(
     task = registry.check_task(task)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
+    mode = mode or checkpoint_mode(checkpoint)
     obs_kind = "state" if checkpoint is None else checkpoint_obs(checkpoint)
     if disturbances is None and obs_kind == "pixels":
         disturbances = ",".join((*DEFAULT_SET, *PIXEL_SET))

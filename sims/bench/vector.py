@@ -95,7 +95,7 @@ def independent_processes(
 
 
 def bench_envs(
-    task: str = "push", policy: str = "planner", mode: str = "sequential", checkpoint: str | Path | None = None,
+    task: str = "push", policy: str = "planner", mode: str | None = None, checkpoint: str | Path | None = None,
     envs: tuple[int, ...] = (1, 8, 32), episodes: int = 32, seed: int = 1000, latency_ms: float | None = 4.0,
     backend: str = "torch", gathers: tuple[str, ...] = ("all", "ready"), progress: bool = True,
     independent: int | None = None,
@@ -105,7 +105,7 @@ def bench_envs(
     and the ceiling the cores give: ``independent`` plain one-environment processes sharing
     nothing (one per CPU core by default; 0: not timed)."""
     from sims import registry
-    from sims.core.drivers import checkpoint_image_size, make_driver
+    from sims.core.drivers import checkpoint_image_size, checkpoint_mode, make_driver
     from sims.core.loop import run_episode
     from sims.core.vector import VectorLoop
     from sims.runs import default_checkpoint
@@ -115,6 +115,7 @@ def bench_envs(
     task = registry.check_task(task)
     if checkpoint is None and policy != "expert":
         checkpoint = default_checkpoint(task)
+    mode = mode or checkpoint_mode(checkpoint)
     image_size = 0 if checkpoint is None else checkpoint_image_size(checkpoint)
     fixed: dict[str, Any] = {} if latency_ms is None else {"charged_latency_s": latency_ms / 1e3}
     seeds = list(range(seed, seed + episodes))

@@ -169,6 +169,28 @@ def checkpoint_obs(checkpoint: str | Path) -> str:
     return "state" if json.loads(config.read_text())["backbone"].get("kind") == "state" else "pixels"
 
 
+MODES = ("sequential", "single", "velocity")
+
+
+def checkpoint_mode(checkpoint: str | Path | None) -> str:
+    """The head a checkpoint folder plans with when no mode is named: its manifest's ``mode``
+    (the one its report-seed figures were measured with; Push plans best from its velocity
+    head, Pusher from its sequential one), else ``velocity`` where that head exists, else its
+    only ``idm-<mode>/`` folder, else ``velocity`` (the head's absence is then reported)."""
+    if checkpoint is None:
+        return "velocity"
+    root = Path(checkpoint)
+    manifest = root / "manifest.json"
+    if manifest.exists():
+        mode = json.loads(manifest.read_text()).get("mode")
+        if mode is not None:
+            if mode not in MODES:
+                raise SimConfigError(f"{manifest}: mode must be one of {MODES}, got {mode!r}")
+            return str(mode)
+    present = [m for m in MODES if (root / f"idm-{m}").is_dir()]
+    return "velocity" if "velocity" in present or len(present) != 1 else present[0]
+
+
 def checkpoint_image_size(checkpoint: str | Path) -> int:
     """The side [pixels] of the camera frames a checkpoint's world model reads; 0 for a state model."""
     if checkpoint_obs(checkpoint) == "state":
@@ -182,7 +204,7 @@ def checkpoint_image_size(checkpoint: str | Path) -> int:
 
 
 def make_driver(
-    policy: str, env: Any, checkpoint: str | Path | None, mode: str = "sequential", backend: str = "torch",
+    policy: str, env: Any, checkpoint: str | Path | None, mode: str | None = None, backend: str = "torch",
     device: str = "cpu", **planner_kw: Any,
 ) -> tuple[Driver, Any]:  # fmt: skip
     """(driver, its world model or None) for ``policy`` (one of POLICIES). ``checkpoint``: a
@@ -198,7 +220,7 @@ def make_driver(
     from odeplan.planner import Planner, PlannerConfig
 
     root = Path(checkpoint)
-    head = root / ("bc" if policy == "bc" else f"idm-{mode}")
+    head = root / ("bc" if policy == "bc" else f"idm-{mode or checkpoint_mode(root)}")
     if not head.exists():
         raise MissingCheckpointError(f"no head for policy {policy!r} at {head}; make one with odeplan train-idm")
     config = PlannerConfig(open_loop=policy == "open-loop", **planner_kw)

@@ -244,7 +244,7 @@ class VectorLoop:
     loaded once in the main process and serves every ``run``."""
 
     def __init__(
-        self, task: str, policy: str, checkpoint: Any = None, mode: str = "sequential", num_envs: int = 8,
+        self, task: str, policy: str, checkpoint: Any = None, mode: str | None = None, num_envs: int = 8,
         image_size: int = 0, backend: str = "torch", on_divergence: str = "fault", gather: str = "auto",
         device: str = "cpu", **planner_kw: Any,
     ) -> None:  # fmt: skip

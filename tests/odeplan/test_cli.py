@@ -77,6 +77,7 @@ def test_collect_train_train_idm_run_chain(tmp_path):
         result = json.loads(report.read_text())
         if policy == "planner":  # every plan charged 3 ms, whatever this machine took
             assert result["latency"] == "fixed 3.0 ms" and result["replan_ms_p50"] == pytest.approx(3.0)
+            assert result["mode"] == "sequential"  # no --mode, no manifest: the folder's only head
         assert {"success_rate", "limit_violations", "missed_deadlines", "replan_ms_p50", "episodes_detail"} <= set(
             result
         )
