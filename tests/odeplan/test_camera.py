@@ -177,28 +177,43 @@ def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, 
         export_planner(ck, "velocity", tmp_path / "p.onnx")
 
 
-def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint):
+def test_heads_no_longer_amplify_inputs_that_never_varied(tmp_path):
     """The goal's block height is 0.02 m in every demonstration, so heads trained before
-    ``train-idm`` gave such inputs unit std itself (the shipped sequential head) divide it by
-    their 1e-3 floor; the camera checkpoint's copies give it unit std. They plan nearly the same
-    from the true goal and barely move when the estimated height is 0.2 mm off."""
+    ``train-idm`` gave such inputs unit std itself divided it by their 1e-3 floor (made here
+    from the shipped sequential head by putting the floor back). ``unamplify_constant_inputs``,
+    which ``train-camera`` applies to its copies of the teacher's heads, gives it unit std
+    again: the mended head plans as the floored one from the true goal and barely moves when
+    the estimated height is 0.2 mm off."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from odeplan.backbones.train_camera import CONSTANT_STD, unamplify_constant_inputs
     from odeplan.planner import Planner
 
-    ck = camera_checkpoint / "ck"
+    height = 18 + 14  # the goal's block height (token 14 of 18)
+    floored, mended = tmp_path / "floored", tmp_path / "mended"
+    shutil.copytree(SHIPPED_PUSH / "idm-sequential", floored)
+    config = json.loads((floored / "config.json").read_text())
+    assert config["stats"]["in_std"][height] == 1.0  # train-idm gave it unit std itself
+    weights = load_file(str(floored / "model.safetensors"))
+    weights["in_std"][height] = CONSTANT_STD
+    config["stats"]["in_std"][height] = CONSTANT_STD
+    save_file(weights, str(floored / "model.safetensors"))
+    (floored / "config.json").write_text(json.dumps(config))
+    shutil.copytree(floored, mended)
+    assert unamplify_constant_inputs(mended) == [height]
     obs, goal = _push_observation(1002, 0)
     moved = {**goal, "object_state": goal["object_state"] + np.array([0, 0, 2e-4, 0, 0, 0])}
     change = {}
-    for name, head in (("shipped", SHIPPED_PUSH / "idm-sequential"), ("camera", ck / "idm-sequential")):
-        planner = Planner.load(SHIPPED_PUSH / "world", head)  # the same world model: the camera's is the teacher's
+    for name, head in (("floored", floored), ("mended", mended)):
+        planner = Planner.load(SHIPPED_PUSH / "world", head)
         planner.reset(goal)
         exact = planner.plan(obs).targets
         planner.reset(moved)
         change[name] = (exact, np.abs(planner.plan(obs).targets - exact).max())
-    same = np.abs(change["shipped"][0] - change["camera"][0]).max()
-    assert same < 5e-3  # the goal's hand height varied by the goal IK's tolerance, below the floor
-    assert change["camera"][1] < 0.05 * change["shipped"][1], change
-    config = json.loads((ck / "idm-sequential" / "config.json").read_text())
-    assert 18 + 14 in config["constant_inputs_unit_std"]  # the goal's block height (token 14 of 18)
+    assert np.abs(change["floored"][0] - change["mended"][0]).max() < 1e-4  # the height equals its mean
+    assert change["mended"][1] < 0.05 * change["floored"][1], change
 
 
 def test_a_rebased_estimator_gives_the_same_object_poses_in_another_teachers_units():
@@ -257,7 +272,10 @@ def test_shipped_camera_checkpoints_run_their_teachers_current_world_model_and_h
     never varied, which the copies give unit std (``unamplify_constant_inputs``). A head of its
     own (the manifest's ``own_heads``: trained on the teacher's world model and chosen on the
     camera's choice seeds) names the teacher's head it was measured beside, so a change of the
-    teacher's head still fails here until the camera checkpoint is measured again."""
+    teacher's head still fails here until the camera checkpoint is measured again. A camera
+    checkpoint rebuilt on a new teacher world model that lost to itself on its choice seeds keeps
+    its own world model and heads (the manifest's ``teacher_world_kept``, naming both world
+    models); a further change of the teacher's fails here again."""
     from safetensors.torch import load_file
 
     from odeplan.backbones.train_camera import CONSTANT_STD
@@ -265,7 +283,16 @@ def test_shipped_camera_checkpoints_run_their_teachers_current_world_model_and_h
 
     root = Path(__file__).resolve().parents[2] / "odeplan" / "checkpoints"
     teacher, camera = root / f"{task}-state", root / f"{task}-pixels"
-    own = json.loads((camera / "manifest.json").read_text()).get("own_heads", {})
+    manifest = json.loads((camera / "manifest.json").read_text())
+    kept = manifest.get("teacher_world_kept")
+    if kept is not None:  # measured beside a rebuild on the teacher's new world model, and kept
+        assert kept["teacher_world"] == world_hash(teacher / "world"), f"{teacher.name}'s world model changed again"
+        assert kept["world"] == world_hash(camera / "world"), f"{camera.name}/world is not the one measured"
+        for part in ("idm-sequential", "idm-velocity"):
+            config = json.loads((camera / part / "config.json").read_text())
+            assert config["world_hash"] == kept["world"], f"{camera.name}/{part} runs another world model"
+        return
+    own = manifest.get("own_heads", {})
     assert set(own) <= {"idm-sequential", "idm-velocity", "bc"}, own  # the world model is always the teacher's
     for part in ("world", "idm-sequential", "idm-velocity", "bc"):
         if part in own:

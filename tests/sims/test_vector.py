@@ -65,7 +65,7 @@ def test_an_independent_process_that_fails_raises_instead_of_hanging():
 def test_batched_plans_on_onnxruntime_give_exactly_the_episodes_of_one_environment():
     """ONNX Runtime's rows do not depend on the batch, so with a fixed charged latency three
     environments in workers reproduce one environment bit for bit, and the plans were batched."""
-    one = run("push", "planner", 3, 1000, progress=False, backend="onnxruntime", **FIXED)
+    one = run("push", "planner", 3, 1000, mode="sequential", progress=False, backend="onnxruntime", **FIXED)
     from sims.runs import default_checkpoint
 
     loop = VectorLoop(
