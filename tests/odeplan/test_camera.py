@@ -177,7 +177,7 @@ def test_onnxruntime_plans_a_camera_checkpoint_as_torch_does(camera_checkpoint, 
         export_planner(ck, "velocity", tmp_path / "p.onnx")
 
 
-def test_heads_no_longer_amplify_inputs_that_never_varied(tmp_path):
+def test_heads_no_longer_amplify_inputs_that_never_varied(camera_checkpoint, tmp_path):
     """The goal's block height is 0.02 m in every demonstration, so heads trained before
     ``train-idm`` gave such inputs unit std itself divided it by their 1e-3 floor (made here
     from the shipped sequential head by putting the floor back). ``unamplify_constant_inputs``,
@@ -188,7 +188,7 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(tmp_path):
 
     from safetensors.torch import load_file, save_file
 
-    from odeplan.backbones.train_camera import CONSTANT_STD, unamplify_constant_inputs
+    from odeplan.backbones.train_camera import CONSTANT_STD, train_camera, unamplify_constant_inputs
     from odeplan.planner import Planner
 
     height = 18 + 14  # the goal's block height (token 14 of 18)
@@ -203,6 +203,14 @@ def test_heads_no_longer_amplify_inputs_that_never_varied(tmp_path):
     (floored / "config.json").write_text(json.dumps(config))
     shutil.copytree(floored, mended)
     assert unamplify_constant_inputs(mended) == [height]
+    teacher = tmp_path / "teacher"  # a teacher with that head: train-camera's copy of it is mended
+    shutil.copytree(SHIPPED_PUSH, teacher)
+    shutil.rmtree(teacher / "idm-sequential")
+    shutil.copytree(floored, teacher / "idm-sequential")
+    train_camera(teacher, [camera_checkpoint / "push.hdf5"], tmp_path / "cam", init=camera_checkpoint / "ck", steps=0,
+                 progress=False)  # fmt: skip
+    copy = json.loads((tmp_path / "cam" / "idm-sequential" / "config.json").read_text())
+    assert copy["constant_inputs_unit_std"] == [height] and copy["stats"]["in_std"][height] == 1.0
     obs, goal = _push_observation(1002, 0)
     moved = {**goal, "object_state": goal["object_state"] + np.array([0, 0, 2e-4, 0, 0, 0])}
     change = {}
