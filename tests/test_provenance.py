@@ -59,8 +59,11 @@ def test_shipped_manifests_name_the_mode_their_figures_were_measured_with(manife
 
 
 def test_a_checkpoint_without_a_manifest_plans_with_velocity_or_its_only_head(tmp_path):
-    from sims.core.drivers import checkpoint_mode
+    from odeplan.idm import MODES
+    from sims.core.drivers import PLANNER_MODES, checkpoint_mode
     from sims.exceptions import SimConfigError
+
+    assert tuple(m for m in MODES if m != "bc") == PLANNER_MODES  # the planner's heads, kept apart from torch
 
     (tmp_path / "idm-sequential").mkdir()
     assert checkpoint_mode(tmp_path) == "sequential"

@@ -55,9 +55,9 @@ def _bench_suite(args: argparse.Namespace) -> int:
     from sims.bench.suite import bench_suite
 
     root = args.out or f"runs/{args.suite}"
-    args.mode = args.mode or "velocity"  # the suite's checkpoints are made here, with every head
+    mode = args.mode or "velocity"  # the suite's checkpoints are made here, with every head
     result = bench_suite(
-        args.suite, args.tasks, root, episodes=args.episodes, mode=args.mode, prepare_size=args.prepare,
+        args.suite, args.tasks, root, episodes=args.episodes, mode=mode, prepare_size=args.prepare,
         demos=args.demos or 200, lr=args.lr or 1e-3, progress=not args.quiet, multitask=args.multitask,
         target_noise=args.target_noise, envs=_one_count(args.envs), recipe=args.recipe,
         extra_dart=args.extra_dart, settle_frames=args.settle_frames,
@@ -65,7 +65,7 @@ def _bench_suite(args: argparse.Namespace) -> int:
     cols = ["planner", "bc", "expert"] + (["planner_multitask", "bc_multitask"] if args.multitask else [])
     rows = [[task, *(r[c] for c in cols), r["replan_ms_p50"]] for task, r in result["tasks"].items()]
     rows.append(["mean", *(result["mean"][c] for c in cols), ""])
-    names = {"planner": f"planner ({args.mode})", "bc": "behaviour cloning", "planner_multitask": "planner, multi-task",
+    names = {"planner": f"planner ({mode})", "bc": "behaviour cloning", "planner_multitask": "planner, multi-task",
              "bc_multitask": "behaviour cloning, multi-task", "expert": "expert"}  # fmt: skip
     print(table(rows, ["task", *(names[c] for c in cols), "planner replan ms p50"]))
     returns = [[task, *(r.get(f"{c}_return", "") for c in ("planner", "bc", "expert"))]

@@ -169,7 +169,7 @@ def checkpoint_obs(checkpoint: str | Path) -> str:
     return "state" if json.loads(config.read_text())["backbone"].get("kind") == "state" else "pixels"
 
 
-MODES = ("sequential", "single", "velocity")
+PLANNER_MODES = ("sequential", "single", "velocity")  # odeplan.idm.MODES but bc; not imported: that needs torch
 
 
 def checkpoint_mode(checkpoint: str | Path | None) -> str:
@@ -184,10 +184,10 @@ def checkpoint_mode(checkpoint: str | Path | None) -> str:
     if manifest.exists():
         mode = json.loads(manifest.read_text()).get("mode")
         if mode is not None:
-            if mode not in MODES:
-                raise SimConfigError(f"{manifest}: mode must be one of {MODES}, got {mode!r}")
+            if mode not in PLANNER_MODES:
+                raise SimConfigError(f"{manifest}: mode must be one of {PLANNER_MODES}, got {mode!r}")
             return str(mode)
-    present = [m for m in MODES if (root / f"idm-{m}").is_dir()]
+    present = [m for m in PLANNER_MODES if (root / f"idm-{m}").is_dir()]
     return "velocity" if "velocity" in present or len(present) != 1 else present[0]
 
 
