@@ -39,8 +39,9 @@ def add_bench_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--disturbances",
         default=None,
-        help="robust: comma-separated, of noise, stale, displace, shove, late, goal, brightness (default: all "
-        "but brightness)",
+        help="robust: comma-separated, of noise, stale, displace, shove, late, goal, brightness, camera "
+        "(default: the first six; from frames all eight); each may set its fields in their units, "
+        "e.g. goal:at_s=0:distance_m=0.03",
     )
     p.add_argument("--scale", type=positive_float, default=1.0, help="robust: times the default magnitudes")
     p.add_argument("--video-failures", default=None, help="robust: a folder for a video of each failed episode")

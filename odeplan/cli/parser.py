@@ -75,7 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="who acts: the expert (demonstrations) or a learnt policy whose states the expert labels (DAgger)",
     )
     p.add_argument("--checkpoint", default=None, help="--driver planner|bc: folder with world/, idm-<mode>/, bc/")
-    p.add_argument("--disturbances", default=None, help="recoveries: episode k meets the (k mod n)-th of these")
+    p.add_argument(
+        "--disturbances",
+        default=None,
+        help="recoveries: episode k meets the (k mod n)-th of these (fields as in bench robust: "
+        "goal:at_s=0 moves the goal from the first frame on)",
+    )
     p.add_argument("--mode", choices=("sequential", "single", "velocity"), default="velocity", help="--driver planner")
     p.add_argument(
         "--takeover",

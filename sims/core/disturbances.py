@@ -377,11 +377,37 @@ PIXEL_SET = ("brightness", "camera")  # what only a policy that sees camera fram
 
 def make_disturbances(names: str | None, scale: float = 1.0) -> list[Disturbance]:
     """The disturbances of comma-separated ``names`` (``DEFAULT_SET`` when None), at ``scale``
-    times their default magnitudes."""
+    times their default magnitudes. An entry may set any of its disturbance's fields after the
+    name, each as ``:field=value`` in the field's units (``goal:at_s=0:distance_m=0.03``: the
+    goal moved 3 cm from the first frame on); a value given so is taken as it is, not scaled."""
     if not (np.isfinite(scale) and scale > 0):
         raise SimConfigError(f"scale must be a positive factor, got {scale}")
     chosen = [n.strip() for n in names.split(",") if n.strip()] if names else list(DEFAULT_SET)
-    unknown = [n for n in chosen if n not in DISTURBANCES]
+    unknown = [n.split(":")[0] for n in chosen if n.split(":")[0] not in DISTURBANCES]
     if unknown:
         raise SimConfigError(f"unknown disturbance(s) {unknown}; expected some of {', '.join(DISTURBANCES)}")
-    return [DISTURBANCES[n]().scaled(scale) for n in chosen]
+    out = [_with_fields(DISTURBANCES[n.split(":")[0]]().scaled(scale), n) for n in chosen]
+    names_seen = [d.name for d in out]
+    twice = sorted({n for n in names_seen if names_seen.count(n) > 1})
+    if twice:  # results are keyed by the family's name
+        raise SimConfigError(f"disturbance(s) {twice} given more than once in {names!r}; give each family once")
+    return out
+
+
+def _with_fields(disturbance: Disturbance, entry: str) -> Disturbance:
+    """``disturbance`` with the ``:field=value`` settings of ``entry`` (its name first)."""
+    fields = {f.name for f in dataclasses.fields(disturbance)}
+    values: dict[str, float] = {}
+    for part in entry.split(":")[1:]:
+        key, sep, text = part.partition("=")
+        key = key.strip()
+        if not sep or key not in fields:
+            raise SimConfigError(
+                f"{entry!r}: {part!r} is not field=value for a field of {disturbance.name!r}; "
+                f"expected one of {', '.join(sorted(fields))}"
+            )
+        try:
+            values[key] = float(text)
+        except ValueError:
+            raise SimConfigError(f"{entry!r}: {key} must be a number, got {text!r}") from None
+    return dataclasses.replace(disturbance, **values) if values else disturbance

@@ -169,6 +169,24 @@ def test_what_a_task_cannot_take_is_said_before_the_episode():
     assert twice[1].force_n == pytest.approx(80.0) and twice[1].duration_s == ArmShoved().duration_s
 
 
+def test_a_family_s_fields_can_be_set_by_name_in_its_units(push):
+    early, noise = make_disturbances("goal:at_s=0:distance_m=0.03, noise:object_m=0.01", scale=2.0)
+    assert (early.at_s, early.distance_m) == (0.0, 0.03)  # a value given is taken as it is, not scaled
+    assert noise.object_m == 0.01 and noise.joint_rad == pytest.approx(2 * SensorNoise().joint_rad)
+    push.reset(1000)
+    before = push.observe()["object_state"][4:6].copy()
+    early.reset(push, 1000)
+    event = early.act(push, 0.0)  # from the first frame on
+    assert event is not None and early.act(push, 0.05) is None
+    moved = event.goal.state["object_state"][4:6]
+    assert np.linalg.norm(moved - before) == pytest.approx(0.03, abs=1e-6)
+    for bad, said in (("goal:at=1", "at_s, distance_m"), ("goal:at_s", "not field=value"),
+                      ("goal:at_s=soon", "must be a number, got 'soon'"), ("goal:at_s=-1", "at_s must be"),
+                      ("goal,goal:at_s=0", "more than once")):  # fmt: skip
+        with pytest.raises(SimConfigError, match=said):
+            make_disturbances(bad)
+
+
 @pytest.mark.slow
 def test_bench_robust_end_to_end_the_planner_survives_stale_observations(tmp_path):
     """One disturbance through ``odeplan bench robust`` on a few seeds: the shipped Push planner
