@@ -15,7 +15,9 @@ frames, as the standard environment (frame skip 5) computes it.
   learnt relative to the joint positions);
 - success: the object within 5 cm of the goal at the end of the episode (5 s);
 - the goal observation is the state the scripted expert ends in from the same seed
-  (privileged, as for the other tasks).
+  (privileged, as for the other tasks); a goal moved mid-episode (``move_goal``) gets the
+  state the expert ends in from that seed with the goal moved the same way at the same
+  frame, played on a second environment, so that the arm and the object in it agree.
 
 Its scripted expert is ``sims.gym.pusher_expert.PusherExpert``.
 """
@@ -96,6 +98,8 @@ class PusherEnv:
         self.max_steps = EPISODE_FRAMES
         self.expert = PusherExpert(self.model, self.arm, frame_s=FRAME_STEPS * self.dt)
         self._goals = GoalMemo(self._expert_goal)  # a seed played again keeps its goal
+        self._replay: PusherEnv | None = None  # plays the expert to a moved goal (``move_goal``)
+        self._seed = 0
         self._obs = self.observe()
 
     @property
@@ -113,6 +117,7 @@ class PusherEnv:
 
     def _start(self, seed: int) -> dict[str, np.ndarray]:
         self.env.reset(seed=int(seed))
+        self._seed = int(seed)
         self.tracked.reset()
         self.frames = 0
         self.episode_return = 0.0
@@ -209,19 +214,36 @@ class PusherEnv:
         return True
 
     def move_goal(self, offset: np.ndarray) -> Goal | None:
+        """Move the goal by ``offset`` (2,) [m] now; the new goal observation is where the
+        scripted expert ends from this episode's seed with the goal moved the same way at the
+        same frame, as the first one is where it ends with the goal left in place."""
         self._slide("goal", offset)
         if self.goal is None:
             return None
-        # The goal observation moved with it: the object at the new goal, the arm as it ended there.
-        state = {k: v.copy() for k, v in self.goal.state.items()}
-        moved = self._obs["object_state"][3:6] - state["object_state"][3:6]
-        state["object_state"][:3] += moved
-        state["object_state"][3:6] += moved
-        self.goal = Goal(None, state, self.instruction)
+        self.goal = self._replayer().expert_goal_moved(self._seed, self.frames, offset)
         return self.goal
+
+    def _replayer(self) -> PusherEnv:
+        """A second environment for the expert's runs, so that this one's episode goes on untouched."""
+        if self._replay is None:
+            self._replay = PusherEnv()
+        return self._replay
+
+    def expert_goal_moved(self, seed: int, frame: int, offset: np.ndarray) -> Goal:
+        """The state the scripted expert ends in from ``seed`` when the goal moves by ``offset``
+        (2,) [m] at ``frame``."""
+        obs = self._start(seed)
+        for k in range(EPISODE_FRAMES):
+            if k == frame:
+                self._slide("goal", offset)
+                obs = self._obs
+            obs = self.step(self.expert.act(obs))[0]
+        return Goal(None, obs, self.instruction)
 
     def shove_body(self) -> int:
         return int(self.model.body("tips_arm").id)
 
     def close(self) -> None:
+        if self._replay is not None:
+            self._replay.close()
         self.env.close()

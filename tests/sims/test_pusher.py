@@ -107,6 +107,30 @@ def test_a_seed_played_again_keeps_the_goal_its_expert_finds_and_the_same_start(
         pusher._goals.find = find
 
 
+
+def test_a_moved_goal_is_where_the_expert_ends_with_it_and_the_episode_goes_on_untouched(pusher):
+    """The goal observation after a move is the expert's end from the same seed with the goal
+    moved at the same frame (arm and object together, as the first goal is), found on another
+    environment: the running episode keeps its own state."""
+    pusher.reset(5)
+    for _ in range(10):
+        pusher.step(pusher.expert_target())
+    state = pusher.data.qpos.copy()
+    offset = np.array([0.04, 0.03])
+    goal = pusher.move_goal(offset).state
+    after = pusher.data.qpos.copy()
+    moved = np.flatnonzero(np.abs(after - state) > 1e-12)  # only the goal's two slide joints moved
+    assert len(moved) == 2 and np.allclose(np.sort(np.abs(after - state)[moved]), [0.03, 0.04])
+    assert pusher.frames == 10 and np.allclose(pusher.observe()["object_state"][3:5], goal["object_state"][3:5])
+    assert np.linalg.norm(goal["object_state"][:2] - goal["object_state"][3:5]) < 0.05  # the expert got there
+    other = PusherEnv()
+    again = other.expert_goal_moved(5, 10, offset).state
+    other.close()
+    for key in goal:
+        np.testing.assert_allclose(goal[key], again[key], atol=1e-12)
+    kept = pusher._goals(5).state  # the goal left in place, for comparison: the arm ends elsewhere
+    assert np.linalg.norm(kept["ee_pos"] - goal["ee_pos"]) > 0.02
+
 @pytest.mark.parametrize("come_again", [True, False])
 def test_the_expert_comes_at_a_moved_object_again_with_the_corner_that_reaches_it(pusher, monkeypatch, come_again):
     """Seed 1016 with its object moved 5 cm at 2.0 s: the corner in use would need joint 3
