@@ -383,15 +383,14 @@ def make_disturbances(names: str | None, scale: float = 1.0) -> list[Disturbance
     if not (np.isfinite(scale) and scale > 0):
         raise SimConfigError(f"scale must be a positive factor, got {scale}")
     chosen = [n.strip() for n in names.split(",") if n.strip()] if names else list(DEFAULT_SET)
-    unknown = [n.split(":")[0] for n in chosen if n.split(":")[0] not in DISTURBANCES]
+    families = [entry.split(":")[0].strip() for entry in chosen]
+    unknown = [n for n in families if n not in DISTURBANCES]
     if unknown:
         raise SimConfigError(f"unknown disturbance(s) {unknown}; expected some of {', '.join(DISTURBANCES)}")
-    out = [_with_fields(DISTURBANCES[n.split(":")[0]]().scaled(scale), n) for n in chosen]
-    names_seen = [d.name for d in out]
-    twice = sorted({n for n in names_seen if names_seen.count(n) > 1})
+    twice = sorted({n for n in families if families.count(n) > 1})
     if twice:  # results are keyed by the family's name
         raise SimConfigError(f"disturbance(s) {twice} given more than once in {names!r}; give each family once")
-    return out
+    return [_with_fields(DISTURBANCES[n]().scaled(scale), entry) for n, entry in zip(families, chosen, strict=True)]
 
 
 def _with_fields(disturbance: Disturbance, entry: str) -> Disturbance:

@@ -107,7 +107,6 @@ def test_a_seed_played_again_keeps_the_goal_its_expert_finds_and_the_same_start(
         pusher._goals.find = find
 
 
-
 def test_a_moved_goal_is_where_the_expert_ends_with_it_and_the_episode_goes_on_untouched(pusher):
     """The goal observation after a move is the expert's end from the same seed with the goal
     moved at the same frame (arm and object together, as the first goal is), found on another
@@ -130,6 +129,7 @@ def test_a_moved_goal_is_where_the_expert_ends_with_it_and_the_episode_goes_on_u
         np.testing.assert_allclose(goal[key], again[key], atol=1e-12)
     kept = pusher._goals(5).state  # the goal left in place, for comparison: the arm ends elsewhere
     assert np.linalg.norm(kept["ee_pos"] - goal["ee_pos"]) > 0.02
+
 
 @pytest.mark.parametrize("come_again", [True, False])
 def test_the_expert_comes_at_a_moved_object_again_with_the_corner_that_reaches_it(pusher, monkeypatch, come_again):
