@@ -24,6 +24,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import mujoco
 import numpy as np
 
 from sims.core.goal import Goal
@@ -338,7 +339,7 @@ class CameraShift(Disturbance):
         axis = self.rng.normal(size=3)
         turn = np.r_[np.cos(self.turn_rad / 2), np.sin(self.turn_rad / 2) * axis / np.linalg.norm(axis)]
         model.cam_pos[cam] = pos + self.shift_m * direction / np.linalg.norm(direction)
-        model.cam_quat[cam] = _quat_mul(quat, turn)
+        mujoco.mju_mulQuat(model.cam_quat[cam], quat, turn)  # the Hamilton product quat ⊗ turn
 
     def observe(self, obs: dict[str, np.ndarray], t: float) -> dict[str, np.ndarray]:
         env = getattr(self, "fresh", None)
@@ -359,14 +360,6 @@ class CameraShift(Disturbance):
                 del self.home
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The Hamilton product a ⊗ b of quaternions (w, x, y, z)."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])  # fmt: skip
-
-
 DISTURBANCES: dict[str, type[Disturbance]] = {
     d.name: d
     for d in (SensorNoise, StaleObservations, ObjectDisplaced, ArmShoved, LatePlans, GoalMoved, Brightness, CameraShift)
@@ -376,10 +369,9 @@ PIXEL_SET = ("brightness", "camera")  # what only a policy that sees camera fram
 
 
 def make_disturbances(names: str | None, scale: float = 1.0) -> list[Disturbance]:
-    """The disturbances of comma-separated ``names`` (``DEFAULT_SET`` when None), at ``scale``
-    times their default magnitudes. An entry may set any of its disturbance's fields after the
-    name, each as ``:field=value`` in the field's units (``goal:at_s=0:distance_m=0.03``: the
-    goal moved 3 cm from the first frame on); a value given so is taken as it is, not scaled."""
+    """The disturbances of comma-separated ``names`` (``DEFAULT_SET`` when None) at ``scale`` times
+    their default magnitudes; ``name:field=value…`` sets fields, unscaled, in their units
+    (``goal:at_s=0:distance_m=0.03``: the goal moved 3 cm from the first frame on)."""
     if not (np.isfinite(scale) and scale > 0):
         raise SimConfigError(f"scale must be a positive factor, got {scale}")
     chosen = [n.strip() for n in names.split(",") if n.strip()] if names else list(DEFAULT_SET)
@@ -387,8 +379,7 @@ def make_disturbances(names: str | None, scale: float = 1.0) -> list[Disturbance
     unknown = [n for n in families if n not in DISTURBANCES]
     if unknown:
         raise SimConfigError(f"unknown disturbance(s) {unknown}; expected some of {', '.join(DISTURBANCES)}")
-    twice = sorted({n for n in families if families.count(n) > 1})
-    if twice:  # results are keyed by the family's name
+    if twice := sorted({n for n in families if families.count(n) > 1}):  # results are keyed by name
         raise SimConfigError(f"disturbance(s) {twice} given more than once in {names!r}; give each family once")
     return [_with_fields(DISTURBANCES[n]().scaled(scale), entry) for n, entry in zip(families, chosen, strict=True)]
 
@@ -398,15 +389,12 @@ def _with_fields(disturbance: Disturbance, entry: str) -> Disturbance:
     fields = {f.name for f in dataclasses.fields(disturbance)}
     values: dict[str, float] = {}
     for part in entry.split(":")[1:]:
-        key, sep, text = part.partition("=")
-        key = key.strip()
+        key, sep, text = (piece.strip() for piece in part.partition("="))
         if not sep or key not in fields:
-            raise SimConfigError(
-                f"{entry!r}: {part!r} is not field=value for a field of {disturbance.name!r}; "
-                f"expected one of {', '.join(sorted(fields))}"
-            )
+            expected = f"field=value for a field of {disturbance.name!r}, one of {', '.join(sorted(fields))}"
+            raise SimConfigError(f"{entry!r}: {part!r} is not {expected}")
         try:
             values[key] = float(text)
         except ValueError:
             raise SimConfigError(f"{entry!r}: {key} must be a number, got {text!r}") from None
-    return dataclasses.replace(disturbance, **values) if values else disturbance
+    return dataclasses.replace(disturbance, **values)
