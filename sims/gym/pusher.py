@@ -125,9 +125,14 @@ class PusherEnv:
         self.expert.reset(self._obs, seed)
         return self._obs
 
-    def _expert_goal(self, seed: int) -> Goal:
+    def _expert_goal(self, seed: int, move: tuple[int, np.ndarray] | None = None) -> Goal:
+        """The state the scripted expert ends in from ``seed``; ``move`` (frame, offset (2,) [m]):
+        with the goal moved by ``offset`` at that frame."""
         obs = self._start(seed)
-        for _ in range(EPISODE_FRAMES):
+        for k in range(EPISODE_FRAMES):
+            if move is not None and k == move[0]:
+                self._slide("goal", move[1])
+                obs = self._obs
             obs = self.step(self.expert.act(obs))[0]
         return Goal(None, obs, self.instruction)
 
@@ -220,7 +225,7 @@ class PusherEnv:
         self._slide("goal", offset)
         if self.goal is None:
             return None
-        self.goal = self._replayer().expert_goal_moved(self._seed, self.frames, offset)
+        self.goal = self._replayer()._expert_goal(self._seed, (self.frames, np.asarray(offset)))
         return self.goal
 
     def _replayer(self) -> PusherEnv:
@@ -228,17 +233,6 @@ class PusherEnv:
         if self._replay is None:
             self._replay = PusherEnv()
         return self._replay
-
-    def expert_goal_moved(self, seed: int, frame: int, offset: np.ndarray) -> Goal:
-        """The state the scripted expert ends in from ``seed`` when the goal moves by ``offset``
-        (2,) [m] at ``frame``."""
-        obs = self._start(seed)
-        for k in range(EPISODE_FRAMES):
-            if k == frame:
-                self._slide("goal", offset)
-                obs = self._obs
-            obs = self.step(self.expert.act(obs))[0]
-        return Goal(None, obs, self.instruction)
 
     def shove_body(self) -> int:
         return int(self.model.body("tips_arm").id)

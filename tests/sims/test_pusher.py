@@ -123,7 +123,7 @@ def test_a_moved_goal_is_where_the_expert_ends_with_it_and_the_episode_goes_on_u
     assert pusher.frames == 10 and np.allclose(pusher.observe()["object_state"][3:5], goal["object_state"][3:5])
     assert np.linalg.norm(goal["object_state"][:2] - goal["object_state"][3:5]) < 0.05  # the expert got there
     other = PusherEnv()
-    again = other.expert_goal_moved(5, 10, offset).state
+    again = other._expert_goal(5, (10, offset)).state
     other.close()
     for key in goal:
         np.testing.assert_allclose(goal[key], again[key], atol=1e-12)
