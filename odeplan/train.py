@@ -30,7 +30,7 @@ from torch import nn
 from tqdm import tqdm
 
 from odeplan import checkpoint
-from odeplan.backbones.state import STD_FLOOR, StateBackbone, state_episodes
+from odeplan.backbones.state import STD_FLOOR, StateBackbone, recorded_goals, state_episodes
 from odeplan.data import IMAGE_KEY
 from odeplan.device import resolve_device
 from odeplan.exceptions import UsageError
@@ -42,8 +42,9 @@ from odeplan.ptflow.loss import encoder_gradient_shares, objective_loss
 class TrainConfig:
     """steps; batch_episodes × windows samples per step; lr, weight_decay of AdamW;
     warmup steps; velocity_decay_start (share of training); clip (gradient norm);
-    horizon_s [s], tau_max and inside_share of the targets; seed; log and checkpoint periods;
-    device."""
+    horizon_s [s], tau_max and inside_share of the targets; goal: each sample's condition, the
+    episode's last frame ('last') or the goal it was recorded with ('recorded', TargetSampler);
+    seed; log and checkpoint periods; device."""
 
     steps: int = 20000
     batch_episodes: int = 16
@@ -56,6 +57,7 @@ class TrainConfig:
     horizon_s: float = 2.5
     tau_max: float = 1.5  # covers 64 frames at 20 Hz (τ = 1.28): the horizon that is evaluated
     inside_share: float = 0.0  # of samples whose anchor leaves room for the offset (TargetSampler)
+    goal: str = "last"
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1000
@@ -70,6 +72,8 @@ class TrainConfig:
             raise UsageError(f"velocity_decay_start must be in (0, 1], got {self.velocity_decay_start}")
         if self.lr <= 0 or self.clip <= 0:
             raise UsageError("lr and clip must be positive")
+        if self.goal not in ("last", "recorded"):
+            raise UsageError(f"goal must be 'last' or 'recorded', got {self.goal!r}")
         resolve_device(self.device)  # a GPU that is not there: said before any data loads
 
 
@@ -113,13 +117,17 @@ def size_preset(size: str) -> SizePreset:
 
 
 def sampler_for(
-    config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray], noise: np.ndarray | None = None
-) -> TargetSampler:
+    config: TrainConfig, episodes: list[np.ndarray], timestamps: list[np.ndarray], noise: np.ndarray | None = None,
+    goals: list[np.ndarray] | None = None,
+) -> TargetSampler:  # fmt: skip
     """The target sampler that ``config`` describes (horizon, τ range, windows per episode),
-    with ``noise`` (token units) on the observation each sample starts from."""
+    with ``noise`` (token units) on the observation each sample starts from and ``goals`` (one
+    per episode) as the conditions when ``config.goal`` is 'recorded'."""
     c = config
+    if (c.goal == "recorded") != (goals is not None):
+        raise UsageError(f"goal {c.goal!r} with {'no' if goals is None else len(goals)} recorded goals")
     return TargetSampler(episodes, timestamps, c.horizon_s, tau_max=c.tau_max, windows=c.windows, input_noise=noise,
-                         inside_share=c.inside_share)  # fmt: skip
+                         inside_share=c.inside_share, goals=goals)  # fmt: skip
 
 
 def schedules(config: TrainConfig) -> tuple[Any, Any]:
@@ -324,7 +332,7 @@ def train_world_model(
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float | None = None,
     obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
-    rollout_weight: float = 0.0, rec_both_sides: bool = False,
+    rollout_weight: float = 0.0, rec_both_sides: bool = False, goal: str = "last",
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
@@ -332,7 +340,7 @@ def train_world_model(
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
     floor of a state model's normalisation (``STD_FLOOR`` unless given); ``obs_noise``
     ((key, std) pairs in each key's units): noise on the state each training sample starts
-    from (state models);
+    from (state models); ``goal``: 'last' or 'recorded' (``TrainConfig``, state models);
     ``velocity_units``: 'frame' or 'tau', the units of L_v, ``rollout_weight`` λ_roll and
     ``rec_both_sides`` (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
     held-out scores are computed on the CPU. A state model's normalisation is fitted on the
@@ -347,8 +355,8 @@ def train_world_model(
     if obs == "pixels":
         from odeplan.backbones.images import image_training_set
 
-        if obs_noise:
-            raise UsageError("obs_noise is for state models (names of state keys); a pixel model got it")
+        if obs_noise or goal != "last":
+            raise UsageError("obs_noise and recorded goals are for state models; a pixel model got them")
         if not backbone_dir:
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
@@ -361,8 +369,9 @@ def train_world_model(
     held_out = held_out_count(len(episodes))
     train_eps, test_eps = episodes[:-held_out], episodes[-held_out:]
     train_ts, test_ts = stamps[:-held_out], stamps[-held_out:]
-    config = preset.train_config(steps, seed=seed, lr=lr, device=device)
-    sampler = sampler_for(config, train_eps, train_ts, noise)
+    config = preset.train_config(steps, seed=seed, lr=lr, device=device, goal=goal)
+    goals = recorded_goals(data, backbone)[:-held_out] if goal == "recorded" else None
+    sampler = sampler_for(config, train_eps, train_ts, noise, goals)
     loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
                       velocity_units=velocity_units, rollout_weight=rollout_weight,
                       rec_both_sides=rec_both_sides)  # fmt: skip

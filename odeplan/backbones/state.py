@@ -135,3 +135,15 @@ def state_episodes(
     tokens = [backbone.encode(e.obs).numpy() for e in episodes]
     noise = backbone.token_noise(episodes[0].obs, obs_noise) if obs_noise else None
     return backbone, tokens, [e.timestamps for e in episodes], noise
+
+
+def recorded_goals(path: str | Path, backbone: StateBackbone, limit: int | None = None) -> list[np.ndarray]:
+    """Each episode's recorded goal observation as tokens (1, C), in the file's order; an
+    episode recorded without one (robomimic, LIBERO) gets its last frame, where it succeeded."""
+    from odeplan.data import EpisodeReader
+
+    goals = []
+    for e in list(EpisodeReader(path).episodes())[:limit]:
+        goal = e.goal or {k: v[-1] for k, v in e.obs.items()}
+        goals.append(backbone.encode(goal).numpy())
+    return goals

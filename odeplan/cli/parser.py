@@ -148,6 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="state: noise on the observation each sample starts from, std per key in its units, "
         "e.g. joint_states=0.005,object_state=0.003",
     )
+    p.add_argument(
+        "--goal",
+        choices=("last", "recorded"),
+        default="last",
+        help="state: the condition of each sample, the episode's last frame or the goal it was recorded with "
+        "(what the planner is given; a disturbed episode can end away from it)",
+    )
     p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")

@@ -76,7 +76,9 @@ class TargetSampler:
     Per episode and batch it draws ``windows`` anchors s_0 uniformly over the frames and
     offsets uniformly over [0, tau_max] of normalised time (``inside_share`` of them placed
     inside the episode); the goal is the episode's last frame (its condition c, reached at
-    the end)."""
+    the end), or with ``goals`` (one (N, C) per episode) the goal the episode was recorded
+    with: what a planner is given at run time, which an episode that was disturbed (the object
+    moved, the arm shoved) can end away from."""
 
     def __init__(
         self,
@@ -87,6 +89,7 @@ class TargetSampler:
         windows: int = 4,
         input_noise: np.ndarray | None = None,
         inside_share: float = 0.0,
+        goals: list[np.ndarray] | None = None,
     ) -> None:
         if not episodes:
             raise UsageError("no episodes to sample from")
@@ -97,6 +100,9 @@ class TargetSampler:
                 f"horizon_s, tau_max must be positive and windows ≥ 1, got {horizon_s}, {tau_max}, {windows}"
             )
         self.episodes = [np.asarray(e, dtype=np.float32) for e in episodes]
+        if goals is not None and [np.shape(g) for g in goals] != [e.shape[1:] for e in self.episodes]:
+            raise UsageError(f"goals must be one token array per episode, each shaped {self.episodes[0].shape[1:]}")
+        self.goals = None if goals is None else [np.asarray(g, dtype=np.float32)[None] for g in goals]
         self.taus = []
         self.frame_tau = []
         for e, ts in zip(self.episodes, timestamps, strict=True):
@@ -136,7 +142,7 @@ class TargetSampler:
             s0.append(states[i0])
             st.append(states[held])
             sd.append(sg_derivative(states, i) / dtau)
-            goal.append(np.repeat(states[-1:], self.windows, axis=0))
+            goal.append(np.repeat(states[-1:] if self.goals is None else self.goals[e], self.windows, axis=0))
             ft.append(np.full(self.windows, dtau))
             tau.append(taus[held] - taus[i0] + (i - held) * dtau)
             if ahead:

@@ -343,3 +343,24 @@ def test_reconstruction_on_both_sides_draws_the_frame_as_far_before_the_anchor_a
         LossConfig(objective="consistency_latent", rec_both_sides=True)
     with pytest.raises(UsageError, match="before=True"):
         objective_parts(model, batch_for(model), LossConfig(rec_both_sides=True))
+
+
+def test_recorded_goals_condition_every_sample_of_their_episode_in_place_of_its_last_frame():
+    """An episode pushed off course ends away from the goal it was given; with ``goals`` each
+    of its samples is conditioned on that goal, and the targets stay the episode's own."""
+    t = np.arange(40) * 0.05
+    episodes = [np.full((40, 1, 2), 10.0 * k, dtype=np.float32) + t[:, None, None] for k in range(3)]
+    goals = [np.array([[100.0 * k, -1.0]], dtype=np.float32) for k in range(3)]
+    hindsight = TargetSampler(episodes, [t] * 3, windows=8)
+    recorded = TargetSampler(episodes, [t] * 3, windows=8, goals=goals)
+    a, b = hindsight.sample(np.random.default_rng(2), 12), recorded.sample(np.random.default_rng(2), 12)
+    for name in ("s_0", "s_t", "s_dot", "tau"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name))
+    episode = (b.s_0[:, 0, 0] / 10).floor()  # episode k's frames lie in [10 k, 10 k + 2)
+    torch.testing.assert_close(b.goal[:, 0, 0], 100.0 * episode)
+    assert torch.all(b.goal[:, 0, 1] == -1.0)
+    torch.testing.assert_close(a.goal[:, 0, 0], 10.0 * episode + float(t[-1]))  # without: the last frame
+    with pytest.raises(UsageError, match="one token array per episode"):
+        TargetSampler(episodes, [t] * 3, goals=goals[:2])
+    with pytest.raises(UsageError, match="one token array per episode"):
+        TargetSampler(episodes, [t] * 3, goals=[np.zeros((1, 3))] * 3)

@@ -10,6 +10,7 @@ import torch
 
 from odeplan.backbones.state import StateBackbone
 from odeplan.checkpoint import CheckpointError
+from odeplan.exceptions import UsageError
 from odeplan.ptflow import LossConfig, ModelConfig
 from odeplan.train import TrainConfig, Trainer, sampler_for, schedules
 from odeplan.world import ODEWorld
@@ -145,3 +146,33 @@ def test_log_shows_how_the_two_terms_share_the_encoder_and_older_logs_keep_their
     make_trainer(older, steps=3).run(progress=False)
     lines = (older / "log.csv").read_text().splitlines()
     assert lines[0] == "step,loss,rec,velocity" and len(lines) == 4 and all(len(x.split(",")) == 4 for x in lines)
+
+
+def test_recorded_goals_are_read_from_the_file_and_named_by_the_training_config(tmp_path):
+    """``odeplan train --goal recorded``: each episode's recorded goal in token units, its last
+    frame where it has none; the config says which, and asks for goals exactly when recorded."""
+    from odeplan.backbones.state import recorded_goals, state_episodes
+    from odeplan.data import Episode
+    from odeplan.episode_writer import EpisodeWriter
+
+    path = tmp_path / "demo.hdf5"
+    writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": 20.0}, {"language_instruction": "x"})
+    for seed in range(3):
+        q = np.arange(12.0).reshape(6, 2) + seed
+        goal = {"q": np.array([50.0, 60.0])} if seed != 1 else {}
+        writer.add(Episode(obs={"q": q}, actions=np.zeros((6, 1)), rewards=np.zeros(6), dones=np.zeros(6),
+                           timestamps=np.arange(6) * 0.05, goal=goal, seed=seed, success=True))  # fmt: skip
+    writer.close()
+    backbone, tokens, stamps, _ = state_episodes(path, keys=("q",))
+    goals = recorded_goals(path, backbone)
+    assert [g.shape for g in goals] == [(1, 2)] * 3
+    np.testing.assert_allclose(backbone.decode(torch.from_numpy(goals[0])), [50.0, 60.0], rtol=1e-6)
+    np.testing.assert_allclose(goals[1], tokens[1][-1], rtol=1e-6)  # no goal recorded: its last frame
+    config = TrainConfig(steps=10, warmup=0, goal="recorded")
+    assert sampler_for(config, tokens, stamps, goals=goals).goals is not None
+    with pytest.raises(UsageError, match="recorded"):
+        sampler_for(config, tokens, stamps)
+    with pytest.raises(UsageError, match="recorded"):
+        sampler_for(TrainConfig(steps=10, warmup=0), tokens, stamps, goals=goals)
+    with pytest.raises(UsageError, match="goal must be"):
+        TrainConfig(steps=10, warmup=0, goal="first")
