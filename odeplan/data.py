@@ -57,6 +57,11 @@ class Episode:
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
+    def goal_or_end(self) -> dict[str, np.ndarray]:
+        """The goal observation it was recorded with; a file without goals (robomimic, LIBERO):
+        its last frame, where the demonstration succeeded."""
+        return self.goal or {k: v[-1] for k, v in self.obs.items()}
+
     def check(self) -> None:
         """Raise EpisodeFileError unless every per-frame array has T rows."""
         t = len(self)

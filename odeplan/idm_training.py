@@ -60,9 +60,7 @@ def build_dataset(
             layout = ActionLayout.of_file(reader.env_args, episode.actions.shape[1], config.proprio_keys[0])
         if episode.actions.shape[1] != layout.dim:
             raise UsageError(f"{path}: actions have {episode.actions.shape[1]} values, its layout says {layout.dim}")
-        # A file without goals (robomimic, LIBERO): each demonstration's last frame, where it succeeded.
-        goal = episode.goal or {k: v[-1] for k, v in episode.obs.items()}
-        g = world.tokens({k: v[None] for k, v in goal.items()})
+        g = world.tokens({k: v[None] for k, v in episode.goal_or_end().items()})
         missing = [k for k in noise if k not in episode.obs]
         if missing:
             raise UsageError(f"obs_noise names {missing}, which {path} does not record (it has {sorted(episode.obs)})")

@@ -138,12 +138,8 @@ def state_episodes(
 
 
 def recorded_goals(path: str | Path, backbone: StateBackbone, limit: int | None = None) -> list[np.ndarray]:
-    """Each episode's recorded goal observation as tokens (1, C), in the file's order; an
-    episode recorded without one (robomimic, LIBERO) gets its last frame, where it succeeded."""
+    """Each episode's recorded goal observation as tokens (1, C), in the file's order (its last
+    frame where the file records none, ``Episode.goal_or_end``)."""
     from odeplan.data import EpisodeReader
 
-    goals = []
-    for e in list(EpisodeReader(path).episodes())[:limit]:
-        goal = e.goal or {k: v[-1] for k, v in e.obs.items()}
-        goals.append(backbone.encode(goal).numpy())
-    return goals
+    return [backbone.encode(e.goal_or_end()).numpy() for e in list(EpisodeReader(path).episodes())[:limit]]
