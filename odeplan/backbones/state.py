@@ -137,9 +137,9 @@ def state_episodes(
     return backbone, tokens, [e.timestamps for e in episodes], noise
 
 
-def recorded_goals(path: str | Path, backbone: StateBackbone, limit: int | None = None) -> list[np.ndarray]:
+def recorded_goals(path: str | Path, backbone: StateBackbone) -> list[np.ndarray]:
     """Each episode's recorded goal observation as tokens (1, C), in the file's order (its last
     frame where the file records none, ``Episode.goal_or_end``)."""
     from odeplan.data import EpisodeReader
 
-    return [backbone.encode(e.goal_or_end()).numpy() for e in list(EpisodeReader(path).episodes())[:limit]]
+    return [backbone.encode(e.goal_or_end()).numpy() for e in EpisodeReader(path).episodes()]
