@@ -332,7 +332,7 @@ def train_world_model(
     stop_gradient: bool = True, resume: bool = False, progress: bool = True, normalise_velocity: bool = False,
     state_keys: tuple[str, ...] | None = None, image_key: str = IMAGE_KEY, std_floor: float | None = None,
     obs_noise: tuple[tuple[str, float], ...] = (), velocity_units: str = "frame", device: str = "cpu",
-    rollout_weight: float = 0.0, rec_both_sides: bool = False, goal: str = "last",
+    rollout_weight: float = 0.0, rec_both_sides: bool = False, goal: str = "last", goal_keys: tuple[str, ...] = (),
 ) -> dict[str, float] | None:  # fmt: skip
     """``odeplan train``: PT-Flow on the demonstrations in ``data`` (the last tenth held out),
     checkpoint and log in ``out``; returns the held-out scores (None on ranks other than 0).
@@ -340,7 +340,8 @@ def train_world_model(
     ``image_key``: the camera frames a pixel model reads; ``std_floor`` [m or rad]: the
     floor of a state model's normalisation (``STD_FLOOR`` unless given); ``obs_noise``
     ((key, std) pairs in each key's units): noise on the state each training sample starts
-    from (state models); ``goal``: 'last' or 'recorded' (``TrainConfig``, state models);
+    from (state models); ``goal``: 'last' or 'recorded' (``TrainConfig``, state models); ``goal_keys``:
+    the observation keys a goal condition keeps (``ModelConfig.goal_dims``; all when empty, state models);
     ``velocity_units``: 'frame' or 'tau', the units of L_v, ``rollout_weight`` λ_roll and
     ``rec_both_sides`` (``LossConfig``); ``device``: where the networks train ('cpu', 'cuda', 'auto'); the
     held-out scores are computed on the CPU. A state model's normalisation is fitted on the
@@ -355,8 +356,8 @@ def train_world_model(
     if obs == "pixels":
         from odeplan.backbones.images import image_training_set
 
-        if obs_noise or goal != "last":
-            raise UsageError("obs_noise and recorded goals are for state models; a pixel model got them")
+        if obs_noise or goal != "last" or goal_keys:
+            raise UsageError("obs_noise, recorded goals and goal keys are for state models; a pixel model got them")
         if not backbone_dir:
             raise UsageError("--obs pixels needs --backbone DIR (from odeplan train-backbone, or a saved DINOv2 model)")
         backbone, episodes, stamps, frames = image_training_set(data, backbone_dir, progress, image_key)
@@ -375,14 +376,9 @@ def train_world_model(
     loss = LossConfig(jvp=jvp, stop_gradient=stop_gradient, normalise_velocity=normalise_velocity,
                       velocity_units=velocity_units, rollout_weight=rollout_weight,
                       rec_both_sides=rec_both_sides)  # fmt: skip
-    trainer = Trainer(
-        preset.model_config(backbone.tokens, frame_tau=sampler.frame_tau[0]),
-        loss,
-        config,
-        backbone,
-        sampler,
-        Path(out),
-    )
+    dims = backbone.channels(goal_keys) if goal_keys else None
+    model = preset.model_config(backbone.tokens, sampler.frame_tau[0], goal_dims=dims)
+    trainer = Trainer(model, loss, config, backbone, sampler, Path(out))
     if resume:
         trainer.resume(Path(out) / "checkpoint")
     trainer.run(progress=progress)

@@ -50,6 +50,16 @@ class StateBackbone:
         ends = np.cumsum(self.sizes)
         return {k: slice(int(e - n), int(e)) for k, n, e in zip(self.keys, self.sizes, ends, strict=True)}
 
+    def channels(self, keys: Sequence[str]) -> tuple[int, ...]:
+        """The token channels of the observation ``keys``, in token order."""
+        groups = self.groups()
+        if not groups:
+            raise UsageError("this backbone does not record each key's width; refit it on the demonstrations")
+        unknown = [k for k in keys if k not in groups]
+        if unknown or not keys:
+            raise UsageError(f"keys {list(keys)} must be some of the ones the model reads, {list(self.keys)}")
+        return tuple(i for k in self.keys if k in keys for i in range(groups[k].start, groups[k].stop))
+
     @property
     def tokens(self) -> tuple[int, int]:
         """(N, C) of the feature tokens."""

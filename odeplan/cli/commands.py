@@ -63,7 +63,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         progress=not args.quiet, normalise_velocity=args.normalise_velocity, state_keys=args.state_keys,
         velocity_units=args.velocity_units, image_key=args.image_key, std_floor=args.std_floor,
         obs_noise=args.obs_noise, device=args.device, rollout_weight=args.rollout_weight,
-        rec_both_sides=args.rec_both_sides, goal=args.goal,
+        rec_both_sides=args.rec_both_sides, goal=args.goal, goal_keys=args.goal_keys,
     )  # fmt: skip
     if result is None:  # under torchrun only rank 0 evaluates and writes
         return 0

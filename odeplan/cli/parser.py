@@ -155,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="state: the condition of each sample, the episode's last frame or the goal it was recorded with "
         "(what the planner is given; a disturbed episode can end away from it)",
     )
+    p.add_argument(
+        "--goal-keys",
+        type=key_list,
+        default=(),
+        help="state: the observation keys a goal keeps, comma-separated (default all); the others are set to "
+        "the demonstrations' mean, e.g. object_state: where the object should end, not where the arm stopped",
+    )
     p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate of AdamW")
     p.add_argument("--jvp", choices=("autograd", "finite_difference"), default="autograd")
     p.add_argument("--no-stop-gradient", action="store_true")

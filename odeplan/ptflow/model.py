@@ -41,7 +41,10 @@ class ModelConfig:
     depth of the attention blocks; velocity_hidden of v_θ; decoupled: condition f_dyn and
     g_dyn on s_0 (False is the paper's ablation: f_dyn(s_t), g_dyn(z)); time_frequency_max
     [rad per unit τ]: the top frequency of v_θ's τ embedding (the lowest is π); the default
-    is half the Nyquist limit of 20 Hz frames over a 2.5 s horizon (τ-frames of 0.02)."""
+    is half the Nyquist limit of 20 Hz frames over a 2.5 s horizon (τ-frames of 0.02);
+    goal_dims: the feature channels a goal condition keeps (None: all), the others set to 0
+    before f_dyn encodes the goal (for a state backbone, the demonstrations' mean: a goal
+    that names where the object should end, not where the arm happened to stop)."""
 
     tokens: tuple[int, int]
     latent_tokens: int = 1
@@ -51,9 +54,15 @@ class ModelConfig:
     velocity_hidden: int = 256
     decoupled: bool = True
     time_frequency_max: float = 25 * math.pi
+    goal_dims: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         n, c = self.tokens
+        if self.goal_dims is not None:
+            dims = tuple(int(d) for d in self.goal_dims)
+            if not dims or len(set(dims)) != len(dims) or not all(0 <= d < c for d in dims):
+                raise UsageError(f"goal_dims must be distinct channels in 0…{c - 1}, got {self.goal_dims}")
+            object.__setattr__(self, "goal_dims", dims)
         if not self.time_frequency_max > math.pi:
             raise UsageError(f"time_frequency_max must exceed π rad per unit τ, got {self.time_frequency_max}")
         if n < 1 or c < 1:
@@ -206,6 +215,16 @@ class PTFlow(nn.Module):
         self.encoder = DynamicsEncoder(config)
         self.decoder = DynamicsDecoder(config)
         self.velocity = VelocityField(config)
+        keep = None
+        if config.goal_dims is not None:
+            keep = torch.zeros(config.tokens[1])
+            keep[list(config.goal_dims)] = 1.0
+        self.goal_keep: torch.Tensor | None
+        self.register_buffer("goal_keep", keep, persistent=False)  # fixed by the config, not learnt
+
+    def masked_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        """The goal tokens with the channels outside ``goal_dims`` set to 0."""
+        return goal if self.goal_keep is None else goal * self.goal_keep
 
     def check_tokens(self, s: torch.Tensor, name: str = "s") -> None:
         n, c = self.config.tokens
@@ -224,14 +243,14 @@ class PTFlow(nn.Module):
         """The goal condition c (B, K, D). A goal observation is encoded like a state,
         f_dyn(s_goal; s_0); other goal kinds (a language instruction, say) plug in by
         overriding this method with an encoder that returns the same shape."""
-        return self.encoder(goal, s_0)
+        return self.encoder(self.masked_goal(goal), s_0)
 
     def encode_start(self, s_0: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_0 = f_dyn(s_0; s_0) and the goal condition c, in one pass of the encoder over both
         when the goal is encoded like a state (a planner's every plan starts here)."""
         if type(self).encode_goal is not PTFlow.encode_goal:  # an overriding goal encoder
             return self.encode(s_0, s_0), self.encode_goal(goal, s_0)
-        z = self.encoder(torch.cat([s_0, goal]), torch.cat([s_0, s_0]))
+        z = self.encoder(torch.cat([s_0, self.masked_goal(goal)]), torch.cat([s_0, s_0]))
         return z[: s_0.shape[0]], z[s_0.shape[0] :]
 
     def decode(self, z: torch.Tensor, s_0: torch.Tensor) -> torch.Tensor:

@@ -364,3 +364,25 @@ def test_recorded_goals_condition_every_sample_of_their_episode_in_place_of_its_
         TargetSampler(episodes, [t] * 3, goals=goals[:2])
     with pytest.raises(UsageError, match="one token array per episode"):
         TargetSampler(episodes, [t] * 3, goals=[np.zeros((1, 3))] * 3)
+
+
+def test_a_goal_keeps_only_its_goal_dims_in_every_encoding_of_it():
+    """``goal_dims``: the goal condition c sees the kept channels and nothing of the others
+    (set to 0, the demonstrations' mean for a state backbone), in the planner's one-pass
+    encoding as in the loss's; the start state itself is never masked."""
+    model = small_model(tokens=(1, 5), goal_dims=(3, 4))
+    s, goal = torch.randn(2, 1, 5), torch.randn(2, 1, 5)
+    arm_moved, object_moved = goal.clone(), goal.clone()
+    arm_moved[..., :3] += 1.0
+    object_moved[..., 3] += 1.0
+    with torch.inference_mode():
+        c = model.encode_goal(goal, s)
+        assert torch.equal(model.encode_goal(arm_moved, s), c)
+        assert not torch.allclose(model.encode_goal(object_moved, s), c, atol=1e-3)
+        z_0, c_start = model.encode_start(s, goal)
+        assert torch.allclose(c_start, c, atol=1e-6) and torch.allclose(z_0, model.encode(s, s), atol=1e-6)
+        assert not torch.allclose(model.encode(arm_moved, s), model.encode(goal, s), atol=1e-3)
+    assert "goal_keep" not in model.state_dict()  # fixed by the config: checkpoints are unchanged
+    for bad in ((), (5,), (1, 1), (-1,)):
+        with pytest.raises(UsageError, match="goal_dims"):
+            small_model(tokens=(1, 5), goal_dims=bad)

@@ -176,3 +176,33 @@ def test_recorded_goals_are_read_from_the_file_and_named_by_the_training_config(
         sampler_for(TrainConfig(steps=10, warmup=0), tokens, stamps, goals=goals)
     with pytest.raises(UsageError, match="goal must be"):
         TrainConfig(steps=10, warmup=0, goal="first")
+
+
+def test_goal_keys_become_the_goal_channels_of_the_saved_world_model(tmp_path):
+    """``odeplan train --goal-keys object_state``: the channels of those keys, saved in the
+    checkpoint's model config and read back, so the planner's goals lose the arm exactly as
+    the training samples' did."""
+    from odeplan.data import Episode
+    from odeplan.episode_writer import EpisodeWriter
+    from odeplan.train import train_world_model
+
+    path = tmp_path / "demo.hdf5"
+    writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": 20.0}, {"language_instruction": "x"})
+    rng = np.random.default_rng(0)
+    for seed in range(10):
+        obs = {"joint_states": rng.normal(size=(20, 3)), "object_state": rng.normal(size=(20, 2))}
+        writer.add(Episode(obs=obs, actions=np.zeros((20, 1)), rewards=np.zeros(20), dones=np.zeros(20),
+                           timestamps=np.arange(20) * 0.05, seed=seed, success=True))  # fmt: skip
+    writer.close()
+    keys = ("joint_states", "object_state")
+    backbone = StateBackbone.fit([{"joint_states": np.ones((2, 3)), "object_state": np.ones((2, 2))}], keys)
+    assert backbone.channels(("object_state",)) == (3, 4) and backbone.channels(keys) == (0, 1, 2, 3, 4)
+    with pytest.raises(UsageError, match="ee_pos"):
+        backbone.channels(("ee_pos",))
+    train_world_model(path, tmp_path / "wm", size="ci", steps=4, state_keys=keys, goal_keys=("object_state",),
+                      progress=False)  # fmt: skip
+    world = ODEWorld.load(tmp_path / "wm" / "checkpoint")
+    assert world.model.config.goal_dims == (3, 4)
+    assert world.model.goal_keep.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]
+    with pytest.raises(UsageError, match="goal keys"):
+        train_world_model(path, tmp_path / "px", obs="pixels", goal_keys=("object_state",), progress=False)
