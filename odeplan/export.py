@@ -52,6 +52,7 @@ class PlanGraph(nn.Module):
 
     def forward(self, s: torch.Tensor, goal: torch.Tensor, proprio: torch.Tensor, reference: torch.Tensor) -> Any:
         cfg, model = self.idm.config, self.model
+        goal = model.masked_goal(goal)  # the head sees the goal as f_dyn does
         if cfg.mode == "bc":
             x = torch.cat([s.flatten(1), goal.flatten(1), proprio], dim=1)
             return self.idm.targets(x, reference)

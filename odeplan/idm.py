@@ -255,8 +255,10 @@ def plan_features(
     """(world-model features (B, F), the latents used (B, L, K, D)) for anchors ``s`` (B, N, C).
 
     ``shift`` [τ] moves the whole grid ahead (latency compensation): the "current"
-    latent is then the one integrated to τ = shift."""
+    latent is then the one integrated to τ = shift. The head sees the goal as f_dyn does
+    (``PTFlow.masked_goal``: without the channels a goal does not keep)."""
     model = world.model
+    goal = model.masked_goal(goal)
 
     def with_observation(feats: torch.Tensor) -> torch.Tensor:
         return torch.cat([*context_features(config, s, goal), feats], dim=1)

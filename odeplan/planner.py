@@ -217,7 +217,7 @@ class Planner(RecedingHorizon):
         p = self._tensor(proprio(observation, self.idm.config.proprio_keys)).reshape(z.shape[0], -1)
         with torch.inference_mode():
             assert self.goal is not None
-            goal = self.goal.expand(z.shape[0], *self.goal.shape[1:])
+            goal = self.world.model.masked_goal(self.goal.expand(z.shape[0], *self.goal.shape[1:]))
             context = context_features(cfg, self.world.tokens(observation), goal)
             x = torch.cat([*context, latents.flatten(1), p], dim=1)
             ref = self._tensor(self.idm.layout.reference(observation)).reshape(

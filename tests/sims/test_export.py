@@ -143,3 +143,32 @@ def test_bad_files_and_settings_are_named(exported, tmp_path):
     checkpoint = str(shipped_checkpoint("push"))
     assert main(["export", "--checkpoint", checkpoint, "--mode", "single", "--out", str(tmp_path / "x.onnx")]) == 2
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_a_goal_without_the_arm_is_masked_inside_the_graph(held_out, tmp_path):
+    """A world model with ``goal_dims`` (``train --goal-keys``): the exported graph plans as torch
+    does, and a goal whose arm differs gives the same targets on both."""
+    import json
+    import shutil
+
+    from odeplan.export import export_planner
+    from odeplan.runtime import OnnxPlanner
+    from odeplan.world import ODEWorld
+
+    checkpoint = shipped_checkpoint("push")
+    shutil.copytree(checkpoint / "world", tmp_path / "world")
+    shutil.copytree(checkpoint / "idm-sequential", tmp_path / "idm-sequential")
+    config = json.loads((tmp_path / "world" / "config.json").read_text())
+    dims = ODEWorld.load(checkpoint / "world").backbone.channels(("object_state",))
+    config["model"]["goal_dims"] = list(dims)
+    (tmp_path / "world" / "config.json").write_text(json.dumps(config))
+    torch_planner = Planner.load(tmp_path / "world", tmp_path / "idm-sequential")
+    onnx_planner = OnnxPlanner(export_planner(tmp_path, "sequential", tmp_path / "masked.onnx"))
+    observations, goals = held_out
+    moved = [{**g, "joint_states": g["joint_states"] + 0.3, "ee_pos": g["ee_pos"] + 0.05} for g in goals]
+    expected = torch_planner.plan(_stack(observations), _stack(goals)).targets
+    np.testing.assert_allclose(onnx_planner.plan(_stack(observations), _stack(goals)).targets, expected, atol=1e-4)
+    np.testing.assert_allclose(onnx_planner.plan(_stack(observations), _stack(moved)).targets, expected, atol=1e-4)
+    np.testing.assert_allclose(torch_planner.plan(_stack(observations), _stack(moved)).targets, expected, atol=1e-5)
+    unmasked = Planner.load(checkpoint / "world", checkpoint / "idm-sequential")
+    assert np.abs(unmasked.plan(_stack(observations), _stack(moved)).targets - expected).max() > 1e-3
