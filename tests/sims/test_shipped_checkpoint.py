@@ -9,7 +9,10 @@ Push the planner's own level is guarded instead of a comparison it loses.
 Each plan is charged a fixed compute time, the median measured on a quiet machine (4 ms on
 the Panda tasks, 7 ms on Pusher), in place of its measured one: a closed-loop result that
 charges measured time changes with the machine's load (a Pusher run in the full suite once
-gave 5/8 where it gives 7/8 alone), and these tests must not.
+gave 5/8 where it gives 7/8 alone), and these tests must not. They also plan on one torch
+thread whatever the machine has: a multi-threaded matrix product rounds differently, and in
+closed loop a last-bit difference can change an episode (the PickPlace pixel planner under a
+moved cube gave 7 of 10 on two threads where one thread, as CI runs, gives 8).
 """
 
 from __future__ import annotations
@@ -19,6 +22,17 @@ import pytest
 from sims.runs import run
 
 PANDA, PUSHER = 0.004, 0.007  # [s] compute time charged per plan: the quiet-machine medians
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Each test plans on one torch thread (see the module docstring), restored after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def _shipped_planner_disturbed(task, name, mode, latency_s, disturbance):
