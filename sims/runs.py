@@ -263,6 +263,29 @@ def after_goal_moved(src: str | Path, out: str | Path, min_frames: int = 20) -> 
     return _cut(reader, out, "after_goal_moved", lambda ep: after, "right", min_frames)
 
 
+def with_object_velocity(src: str | Path, out: str | Path) -> int:
+    """The episodes of a Pusher file recorded before Pusher observed ``object_vel``, with it
+    added from the recorded object positions as the environment computes it
+    (``sims.gym.pusher.object_velocity``), into ``out``. Only for files whose episodes start
+    at their first frame (cut ones, ``after_goal_moved``, lack the frames before the cut: add
+    the velocity first, then cut). Returns the count."""
+    from sims.gym.pusher import TASK, object_velocity
+
+    reader = EpisodeReader(src)
+    if reader.env_args.get("env_name") != TASK or reader.env_args.get("after_goal_moved"):
+        raise SimConfigError(f"{src}: with_object_velocity takes an uncut {TASK} file")
+    if Path(out).exists():
+        raise SimConfigError(f"{out} exists: with_object_velocity writes a new file")
+    writer = EpisodeWriter(out, dict(reader.env_args), reader.problem_info)
+    frame_s = 1.0 / float(reader.env_args["frame_rate"])
+    for ep in reader.episodes():
+        if ep.timestamps[0] != 0.0 or not np.allclose(np.diff(ep.timestamps), frame_s):
+            raise SimConfigError(f"{src}: an episode does not start at 0 s or skips frames")
+        vel = object_velocity(ep.obs["object_state"][:, :2], frame_s).astype(ep.obs["object_state"].dtype)
+        writer.add(dataclasses.replace(ep, obs={**ep.obs, "object_vel": vel}))
+    return writer.close()
+
+
 def _cut(
     reader: EpisodeReader, out: str | Path, tag: str, start: Callable[[Any], float], side: Literal["left", "right"],
     min_frames: int,

@@ -93,7 +93,9 @@ class SensorNoise(Disturbance):
     """Gaussian noise on every observed value, by kind of quantity (standard deviations): joint
     encoders [rad], joint velocities [rad/s], finger positions [m], the end effector's position
     [m] and orientation [rad], object positions [m] and angles [rad] (a depth camera's pose
-    estimate). Dimensions that hardly move in the demonstrations get the same noise."""
+    estimate) and velocities [m/s]. Dimensions that hardly move in the demonstrations get the
+    same noise. Object velocities draw from a stream of their own, so that the other values'
+    noise is what it was before environments observed them."""
 
     name: ClassVar[str] = "noise"
     joint_rad: float = 0.005  # an encoder behind a flexible gearbox (Franka's resolve ~1e-4 rad)
@@ -103,24 +105,27 @@ class SensorNoise(Disturbance):
     ee_rad: float = 0.005
     object_m: float = 0.003  # a cheap depth camera's pose estimate at under a metre
     object_rad: float = 0.02
+    object_m_s: float = 0.03  # positions 3 mm apart differenced over 0.15 s (Pusher's ``object_vel``)
 
     def reset(self, env: Any, seed: int) -> None:
         super().reset(env, seed)
         sigma = {"joint_rad": self.joint_rad, "joint_vel": self.joint_vel_rad_s, "gripper_m": self.gripper_m,
-                 "ee_m": self.ee_m, "object_m": self.object_m, "object_rad": self.object_rad}  # fmt: skip
-        self.sigmas = {}
-        self.quaternions = []
+                 "ee_m": self.ee_m, "object_m": self.object_m, "object_rad": self.object_rad,
+                 "object_m_s": self.object_m_s}  # fmt: skip
+        self.sigmas, self.quaternions, self.own = {}, [], {}
         for key, units in env.observation_units().items():
             if units and units[0] == "quat":
                 self.quaternions.append(key)
             else:
                 self.sigmas[key] = np.array([sigma[u] for u in units])
+            if units and units[0] == "object_m_s":
+                self.own[key] = np.random.default_rng([seed, zlib.crc32(key.encode())])
 
     def observe(self, obs: dict[str, np.ndarray], t: float) -> dict[str, np.ndarray]:
         out = dict(obs)
         for key, sigma in self.sigmas.items():
             if key in out and sigma.size:
-                out[key] = out[key] + self.rng.normal(0.0, 1.0, sigma.shape) * sigma
+                out[key] = out[key] + self.own.get(key, self.rng).normal(0.0, 1.0, sigma.shape) * sigma
         for key in self.quaternions:  # a small rotation: half-angle noise on the vector part, renormalised
             if key in out:
                 q = out[key] + np.r_[0.0, self.rng.normal(0.0, self.ee_rad / 2, 3)]
@@ -201,8 +206,7 @@ class ArmShoved(Disturbance):
 
     def reset(self, env: Any, seed: int) -> None:
         super().reset(env, seed)
-        self.state = "before"
-        self.force = np.r_[self.force_n * _direction(self.rng), 0.0]
+        self.state, self.force = "before", np.r_[self.force_n * _direction(self.rng), 0.0]
 
     def act(self, env: Any, t: float) -> Event | None:
         if self.state == "before" and t >= self.at_s:
@@ -268,8 +272,7 @@ class Delayed:
         return np.asarray(self.inner.target(time))
 
     def report(self) -> dict[str, Any]:
-        report: dict[str, Any] = self.inner.report()
-        return report
+        return dict(self.inner.report())
 
     def defer(self, time: float) -> None:
         self.inner.defer(time)
@@ -293,9 +296,8 @@ class GoalMoved(Once):
 
     def happen(self, env: Any, t: float) -> Event:
         goal = env.move_goal(self.distance_m * _direction(self.rng))
-        if goal is None:
-            return Event(f"goal could not be moved at {t:.2f} s")
-        return Event(f"goal moved {self.distance_m * 100:.1f} cm at {t:.2f} s", goal)
+        what = "goal could not be moved" if goal is None else f"goal moved {self.distance_m * 100:.1f} cm"
+        return Event(f"{what} at {t:.2f} s", goal)
 
 
 @dataclass
@@ -334,12 +336,10 @@ class CameraShift(Disturbance):
         self.fresh = env
         if not hasattr(self, "home"):
             self.home = model.cam_pos[cam].copy(), model.cam_quat[cam].copy()
-        pos, quat = self.home
-        direction = self.rng.normal(size=3)
-        axis = self.rng.normal(size=3)
+        direction, axis = self.rng.normal(size=3), self.rng.normal(size=3)
         turn = np.r_[np.cos(self.turn_rad / 2), np.sin(self.turn_rad / 2) * axis / np.linalg.norm(axis)]
-        model.cam_pos[cam] = pos + self.shift_m * direction / np.linalg.norm(direction)
-        mujoco.mju_mulQuat(model.cam_quat[cam], quat, turn)  # the Hamilton product quat ⊗ turn
+        model.cam_pos[cam] = self.home[0] + self.shift_m * direction / np.linalg.norm(direction)
+        mujoco.mju_mulQuat(model.cam_quat[cam], self.home[1], turn)  # the Hamilton product quat ⊗ turn
 
     def observe(self, obs: dict[str, np.ndarray], t: float) -> dict[str, np.ndarray]:
         env = getattr(self, "fresh", None)

@@ -111,7 +111,7 @@ class FrameLoop:
     def observation_units(self) -> dict[str, tuple[str, ...]]:
         """The kind of quantity of every observed value, by the project's observation names."""
         kinds = {"joint_states": "joint_rad", "joint_vel": "joint_vel", "gripper_states": "gripper_m",
-                 "ee_pos": "ee_m", "object_state": "object_m"}  # fmt: skip
+                 "ee_pos": "ee_m", "object_state": "object_m", "object_vel": "object_m_s"}  # fmt: skip
         return {k: (kinds[k],) * int(np.size(v)) for k, v in self._obs.items() if k in kinds}
 
     def disturbable(self) -> set[str]:

@@ -10,7 +10,9 @@ frames, as the standard environment (frame skip 5) computes it.
 
 - observations: ``joint_states`` and ``joint_vel`` (7 each), ``gripper_states`` (empty:
   the arm has no fingers), ``ee_pos`` (the fingertip), ``object_state`` (object and goal
-  positions);
+  positions), ``object_vel`` (the object's planar velocity [m/s] over the last
+  ``VELOCITY_FRAMES`` frames, as a tracker differencing its positions gives it:
+  ``object_velocity``; no shipped model reads it);
 - targets (the action): 7 joint positions [rad] for the tracker (``ACTION_LAYOUT``:
   learnt relative to the joint positions);
 - success: the object within 5 cm of the goal at the end of the episode (5 s);
@@ -54,6 +56,18 @@ FRAME_STEPS = 5  # physics steps (10 ms) per observation, as Pusher-v5's frame s
 EPISODE_FRAMES = 100  # 5 s, Pusher-v5's episode length
 SUCCESS_RADIUS = 0.05  # [m] object to goal at the end of the episode
 ACTION_LAYOUT = {"dim": 7, "relative_to": "joint_states", "relative_dims": 7}
+VELOCITY_FRAMES = 3  # frames (0.15 s) the object's velocity is differenced over, as the expert's speed feedback
+
+
+def object_velocity(xy: np.ndarray, frame_s: float) -> np.ndarray:
+    """The object's velocity [m/s] at every frame of a trail of its positions ``xy`` (T, 2) [m],
+    one per frame from an episode's first: the difference to ``VELOCITY_FRAMES`` frames before
+    (to the first frame, early on), over their time; 0 at the first frame."""
+    xy = np.asarray(xy, dtype=np.float64)
+    k = np.arange(len(xy))
+    ref = np.maximum(k - VELOCITY_FRAMES, 0)
+    span = np.maximum(k - ref, 1)[:, None] * frame_s
+    return (xy - xy[ref]) / span
 
 
 def pusher_xml() -> str:
@@ -100,6 +114,7 @@ class PusherEnv:
         self._goals = GoalMemo(self._expert_goal)  # a seed played again keeps its goal
         self._replay: PusherEnv | None = None  # plays the expert to a moved goal (``move_goal``)
         self._seed = 0
+        self._trail: list[np.ndarray] = []  # the object's xy at the start of every frame so far
         self._obs = self.observe()
 
     @property
@@ -121,6 +136,7 @@ class PusherEnv:
         self.tracked.reset()
         self.frames = 0
         self.episode_return = 0.0
+        self._trail = []
         self._obs = self.observe()
         self.expert.reset(self._obs, seed)
         return self._obs
@@ -138,12 +154,15 @@ class PusherEnv:
 
     def observe(self) -> dict[str, np.ndarray]:
         d = self.data
+        here = d.body("object").xpos[:2].copy()
+        recent = self._trail[max(0, self.frames - VELOCITY_FRAMES) : self.frames]
         return {
             "joint_states": d.qpos[:7].copy(),
             "joint_vel": d.qvel[:7].copy(),
             "gripper_states": np.zeros(0),
             "ee_pos": d.site_xpos[self.arm.site_id].copy(),
             "object_state": np.concatenate([d.body("object").xpos, d.body("goal").xpos]),
+            "object_vel": object_velocity(np.array([*recent, here]), FRAME_STEPS * self.dt)[-1],
         }
 
     def object_to_goal(self) -> float:
@@ -158,6 +177,7 @@ class PusherEnv:
             raise InvalidActionError(f"a Pusher target is 7 finite joint positions [rad], got {target}")
         target = np.clip(target, self.arm.q_min, self.arm.q_max)
         reward = 0.0
+        self._trail.append(self.data.body("object").xpos[:2].copy())  # where this frame starts (after any move)
         tracking = TrackingTarget(target)
         for _ in range(FRAME_STEPS):
             mujoco.mj_forward(self.model, self.data)

@@ -51,6 +51,31 @@ def test_sensor_noise_is_the_same_on_the_same_seed_and_scaled_by_kind_of_quantit
     assert all(abs(np.linalg.norm(d["ee_ori"]) - 1) < 1e-12 for d in draws[0])  # still a unit quaternion
 
 
+def test_an_object_velocity_gets_its_own_noise_and_leaves_the_other_values_draws_as_they_were():
+    """Pusher observes ``object_vel`` [m/s]; its noise (0.03 m/s) comes from a stream of its own,
+    so every other value's noise on a seed is what it was before the key existed."""
+    from sims.core.frame_env import FrameLoop
+    from sims.gym.pusher import PusherEnv
+
+    env = FrameLoop(PusherEnv())
+    obs = env.reset(1000)
+    without = {k: v for k, v in obs.items() if k != "object_vel"}
+    before = type("Before", (), {"observation_units": lambda self: {
+        k: u for k, u in env.observation_units().items() if k != "object_vel"}})()  # fmt: skip
+    draws = []
+    for source, seen in ((env, obs), (before, without)):
+        noise = SensorNoise()
+        noise.reset(source, 1000)
+        draws.append([noise.observe(seen, 0.05 * k) for k in range(300)])
+    for a, b in zip(*draws, strict=True):
+        for key in without:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert env.observation_units()["object_vel"] == ("object_m_s",) * 2
+    np.testing.assert_allclose(np.std([d["object_vel"] - obs["object_vel"] for d in draws[0]], axis=0), 0.03,
+                               rtol=0.2)  # fmt: skip
+    env.close()
+
+
 def test_stale_observations_hand_over_the_previous_one_at_the_set_share(push):
     stale = StaleObservations(share=0.3)
     stale.reset(push, 1000)

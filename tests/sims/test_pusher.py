@@ -265,3 +265,37 @@ def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(
     assert all(row[f"{p}_return"] < 0 for p in ("planner", "bc", "expert"))  # Pusher's return is a cost
     assert result["prepare"]["target_noise"] == 0.03
     assert EpisodeReader(tmp_path / "Pusher-v5" / "demos.hdf5").env_args["target_noise"] == 0.03
+
+
+def test_the_object_velocity_is_its_recent_motion_and_a_file_gets_the_same_offline(tmp_path):
+    """``object_vel`` is the object's displacement over the last 3 frames by their time, from the
+    frames the environment stepped (a jump mid-episode shows in it); ``with_object_velocity``
+    adds it to a file recorded without it, value for value, and refuses a cut or foreign file."""
+    import dataclasses
+
+    from odeplan.data import EpisodeReader
+    from odeplan.episode_writer import EpisodeWriter
+    from sims.exceptions import SimConfigError
+    from sims.runs import collect, with_object_velocity
+
+    path, bare, again = tmp_path / "d.hdf5", tmp_path / "bare.hdf5", tmp_path / "again.hdf5"
+    collect("gym:Pusher-v5", 1, path, image_size=0, seed=20900, progress=False, disturbances="displace")
+    (ep,) = EpisodeReader(path).episodes()
+    xy, vel, frame_s = ep.obs["object_state"][:, :2], ep.obs["object_vel"], 0.05
+    np.testing.assert_array_equal(vel[0], 0.0)
+    np.testing.assert_allclose(vel[10:], (xy[10:] - xy[7:-3]) / (3 * frame_s), atol=1e-12)
+    assert 0.04 < np.median(np.linalg.norm(vel[60:80], axis=1)) < 0.2  # the push back after the jump
+    jump = int(np.argmax(np.linalg.norm(np.diff(xy, axis=0), axis=1))) + 1  # the displacement, at 2.0 s
+    assert ep.timestamps[jump] == pytest.approx(2.0) and np.linalg.norm(vel[jump]) > 0.25
+    reader = EpisodeReader(path)
+    writer = EpisodeWriter(bare, reader.env_args, reader.problem_info)
+    writer.add(dataclasses.replace(ep, obs={k: v for k, v in ep.obs.items() if k != "object_vel"}))
+    writer.close()
+    assert with_object_velocity(bare, again) == 1
+    (rebuilt,) = EpisodeReader(again).episodes()
+    np.testing.assert_array_equal(rebuilt.obs["object_vel"], vel)
+    with pytest.raises(SimConfigError, match="exists"):
+        with_object_velocity(bare, again)
+    collect("push", 1, tmp_path / "push.hdf5", image_size=0, seed=20900, progress=False)
+    with pytest.raises(SimConfigError, match="uncut gym:Pusher-v5 file"):
+        with_object_velocity(tmp_path / "push.hdf5", tmp_path / "no.hdf5")
