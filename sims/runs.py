@@ -263,6 +263,21 @@ def after_goal_moved(src: str | Path, out: str | Path, min_frames: int = 20) -> 
     return _cut(reader, out, "after_goal_moved", lambda ep: after, "right", min_frames)
 
 
+def after_displaced(src: str | Path, out: str | Path, min_frames: int = 20) -> int:
+    """The episodes of a ``collect --disturbances displace`` file from the frame that shows the
+    object moved on (the expert's recovery), each re-timed to start at 0, into ``out``. The
+    frames before it carry labels up to the head's horizon ahead, and those after the move
+    are the expert's answer to a jump no observation before it shows. Returns the count."""
+    reader = EpisodeReader(src)
+    moved = [d for d in reader.env_args.get("disturbances") or [] if d.get("name") == "displace"]
+    if not moved:
+        raise SimConfigError(f"{src} was not recorded with collect --disturbances displace: no move to cut at")
+    if reader.env_args.get("after_displaced"):
+        raise SimConfigError(f"{src} is cut at the move already (after_displaced)")
+    at = float(moved[0]["at_s"]) - 1e-6  # the frame at the move shows the object moved: it stays
+    return _cut(reader, out, "after_displaced", lambda ep: at, "left", min_frames)
+
+
 def with_object_velocity(src: str | Path, out: str | Path) -> int:
     """The episodes of a Pusher file recorded before Pusher observed ``object_vel``, with it
     added from the recorded object positions as the environment computes it

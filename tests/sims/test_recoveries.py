@@ -9,7 +9,7 @@ from odeplan.data import EpisodeReader
 from sims.exceptions import SimConfigError
 from sims.panda.experts import make_expert
 from sims.panda.loop_env import PandaLoop
-from sims.runs import after_goal_moved, after_handover, collect
+from sims.runs import after_displaced, after_goal_moved, after_handover, collect
 
 
 def _assert_expert_labels(task: str, episode) -> None:
@@ -123,6 +123,27 @@ def test_goal_moved_demonstrations_keep_only_the_frames_that_head_for_the_record
         after_goal_moved(tmp_path / "plain.hdf5", tmp_path / "nothing.hdf5")
     with pytest.raises(SimConfigError, match="exists"):
         after_goal_moved(tmp_path / "moved.hdf5", tmp_path / "after.hdf5")
+
+
+def test_displaced_demonstrations_keep_the_recovery_from_the_frame_that_shows_the_move(tmp_path):
+    """Frames before the move carry labels up to the head's horizon ahead, some of them the
+    expert's answer to a jump nothing before it shows: ``after_displaced`` keeps the episode from
+    the first frame in which the object is seen moved, re-timed to start at 0."""
+    collect("push", 2, tmp_path / "moved.hdf5", image_size=0, seed=20011, progress=False, disturbances="displace")
+    assert after_displaced(tmp_path / "moved.hdf5", tmp_path / "after.hdf5") == 2
+    moved, after = (EpisodeReader(tmp_path / f"{n}.hdf5").episodes() for n in ("moved", "after"))
+    for ep, cut in zip(moved, after, strict=True):
+        step = np.linalg.norm(np.diff(ep.obs["object_state"][:, :2], axis=0), axis=1)  # the block's xy per frame
+        jump = int(np.argmax(step)) + 1
+        assert step[jump - 1] > 0.03 and ep.timestamps[jump] == pytest.approx(2.0)  # the 5 cm move, seen at 2.0 s
+        assert len(cut) == len(ep) - jump and cut.timestamps[0] == 0.0
+        np.testing.assert_array_equal(cut.obs["object_state"], ep.obs["object_state"][jump:])
+        np.testing.assert_array_equal(cut.actions, ep.actions[jump:])
+    with pytest.raises(SimConfigError, match="cut at the move already"):
+        after_displaced(tmp_path / "after.hdf5", tmp_path / "twice.hdf5")
+    collect("push", 1, tmp_path / "plain.hdf5", image_size=0, seed=20011, progress=False)
+    with pytest.raises(SimConfigError, match="not recorded with collect --disturbances displace"):
+        after_displaced(tmp_path / "plain.hdf5", tmp_path / "nothing.hdf5")
 
 
 def test_takeover_needs_a_learnt_driver_and_a_window(tmp_path):
