@@ -287,15 +287,17 @@ def with_object_velocity(src: str | Path, out: str | Path) -> int:
     from sims.gym.pusher import TASK, object_velocity
 
     reader = EpisodeReader(src)
-    if reader.env_args.get("env_name") != TASK or reader.env_args.get("after_goal_moved"):
-        raise SimConfigError(f"{src}: with_object_velocity takes an uncut {TASK} file")
+    cut = [tag for tag in ("after_goal_moved", "after_displaced", "after_handover") if reader.env_args.get(tag)]
+    if reader.env_args.get("env_name") != TASK or cut:
+        raise SimConfigError(f"{src}: with_object_velocity takes an uncut {TASK} file (got {cut or 'another task'})")
     if Path(out).exists():
         raise SimConfigError(f"{out} exists: with_object_velocity writes a new file")
-    writer = EpisodeWriter(out, dict(reader.env_args), reader.problem_info)
     frame_s = 1.0 / float(reader.env_args["frame_rate"])
-    for ep in reader.episodes():
+    for ep in reader.episodes():  # checked before anything is written
         if ep.timestamps[0] != 0.0 or not np.allclose(np.diff(ep.timestamps), frame_s):
-            raise SimConfigError(f"{src}: an episode does not start at 0 s or skips frames")
+            raise SimConfigError(f"{src}: episode of seed {ep.seed} does not start at 0 s or skips frames")
+    writer = EpisodeWriter(out, dict(reader.env_args), reader.problem_info)
+    for ep in reader.episodes():
         vel = object_velocity(ep.obs["object_state"][:, :2], frame_s).astype(ep.obs["object_state"].dtype)
         writer.add(dataclasses.replace(ep, obs={**ep.obs, "object_vel": vel}))
     return writer.close()

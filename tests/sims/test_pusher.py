@@ -276,7 +276,7 @@ def test_the_object_velocity_is_its_recent_motion_and_a_file_gets_the_same_offli
     from odeplan.data import EpisodeReader
     from odeplan.episode_writer import EpisodeWriter
     from sims.exceptions import SimConfigError
-    from sims.runs import collect, with_object_velocity
+    from sims.runs import after_displaced, collect, with_object_velocity
 
     path, bare, again = tmp_path / "d.hdf5", tmp_path / "bare.hdf5", tmp_path / "again.hdf5"
     collect("gym:Pusher-v5", 1, path, image_size=0, seed=20900, progress=False, disturbances="displace")
@@ -296,6 +296,10 @@ def test_the_object_velocity_is_its_recent_motion_and_a_file_gets_the_same_offli
     np.testing.assert_array_equal(rebuilt.obs["object_vel"], vel)
     with pytest.raises(SimConfigError, match="exists"):
         with_object_velocity(bare, again)
+    assert after_displaced(bare, tmp_path / "cut.hdf5") == 1
+    with pytest.raises(SimConfigError, match="uncut gym:Pusher-v5 file"):
+        with_object_velocity(tmp_path / "cut.hdf5", tmp_path / "no.hdf5")
     collect("push", 1, tmp_path / "push.hdf5", image_size=0, seed=20900, progress=False)
     with pytest.raises(SimConfigError, match="uncut gym:Pusher-v5 file"):
         with_object_velocity(tmp_path / "push.hdf5", tmp_path / "no.hdf5")
+    assert not (tmp_path / "no.hdf5").exists()
