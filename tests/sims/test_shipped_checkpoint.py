@@ -92,7 +92,7 @@ def test_shipped_push_planner_survives_sensor_noise():
 @pytest.mark.slow
 def test_shipped_pusher_planner_pushes_the_object_home_within_limits():
     """Gymnasium's Pusher-v5 from the shipped checkpoint (over the 50 choice seeds the planner got
-    0.96, on the report seeds 0.96; on these 8 seeds, 7 ms charged per plan, 8 of 8)."""
+    0.92, on the report seeds 0.96; on these 8 seeds, 7 ms charged per plan, 8 of 8)."""
     result = run("gym:Pusher-v5", "planner", episodes=8, seed=1000, mode="sequential", progress=False,
                  charged_latency_s=PUSHER)  # fmt: skip
     assert result["checkpoint"].endswith("pusher-state") and result["return_mean"] < 0
@@ -105,8 +105,8 @@ def test_shipped_pusher_planner_follows_a_moved_goal():
     """Gymnasium's Pusher keeps its goal fixed, so a checkpoint trained on its demonstrations alone
     never saw another: with the goal moved 6 cm at 1.5 s it got 0.00 over 50 seeds (0 of these
     8). The shipped one also learnt from demonstrations with the goal moved, kept from the move on,
-    and with the goal moved from the first frame (choice seeds 0.84, report seeds 0.80; 7 of
-    these 8; the checkpoint before it 3 of 8)."""
+    and with the goal moved from the first frame (choice seeds 0.82, report seeds 0.78; 7 of
+    these 8; the checkpoint two before it 3 of 8)."""
     from sims.core.disturbances import GoalMoved
 
     results = _shipped_planner_disturbed("gym:Pusher-v5", "pusher", "sequential", PUSHER, GoalMoved())
