@@ -287,7 +287,7 @@ def with_object_velocity(src: str | Path, out: str | Path) -> int:
     from sims.gym.pusher import TASK, object_velocity
 
     reader = EpisodeReader(src)
-    cut = [tag for tag in ("after_goal_moved", "after_displaced", "after_handover") if reader.env_args.get(tag)]
+    cut = [tag for tag in CUT_TAGS if reader.env_args.get(tag)]
     if reader.env_args.get("env_name") != TASK or cut:
         raise SimConfigError(f"{src}: with_object_velocity takes an uncut {TASK} file (got {cut or 'another task'})")
     if Path(out).exists():
@@ -303,12 +303,16 @@ def with_object_velocity(src: str | Path, out: str | Path) -> int:
     return writer.close()
 
 
+CUT_TAGS = ("after_handover", "after_goal_moved", "after_displaced")  # env_args flags of files cut by ``_cut``
+
+
 def _cut(
     reader: EpisodeReader, out: str | Path, tag: str, start: Callable[[Any], float], side: Literal["left", "right"],
     min_frames: int,
 ) -> int:  # fmt: skip
     """Every episode of ``reader`` from its first frame at (``side`` 'left') or after ('right')
     the time ``start(episode)`` [s] on, re-timed to start at 0, into the new file ``out``."""
+    assert tag in CUT_TAGS, tag
     if Path(out).exists():
         raise SimConfigError(f"{out} exists: {tag} writes a new file")
     writer = EpisodeWriter(out, {**reader.env_args, tag: True}, reader.problem_info)
