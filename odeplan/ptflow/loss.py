@@ -53,7 +53,7 @@ class LossConfig:
     'tau' sent L_v 180–550 times the gradient of L_rec into f_dyn, and frame units cut the
     64-frame error from 0.083–0.094 to 0.034–0.041 and the reconstruction 15–30 times. On
     400 PickPlace episodes (one seed) they were 2.6 times better at 16 frames but 2.5 times
-    worse at 64 (see the README).
+    worse at 64 (docs/world-model.md).
 
     rollout_weight λ_roll (first-order only; 0, the paper's PT-Flow, by default): adds
     ‖z_t + ∫ v_θ over ``ahead`` frames − sg(f_dyn(s_{t+ahead}; s_0))‖², one RK4 step with
@@ -63,16 +63,16 @@ class LossConfig:
     does (held-out ‖v − ż‖²/‖ż‖² 0.091 against 0.24, three seeds), yet its integrated latent
     leaves f_dyn's LayerNorm sphere (|RMS(z) − 1| 0.22 at 64 frames, 0.015 for the baseline)
     and the 64-frame error is 0.44–0.95 against 0.0116; with λ_roll = 1 it is 0.0101
-    (README, bench world-model).
+    (docs/world-model.md, bench world-model).
     Off by default: in closed loop on Push (600 episodes, three sequential heads per world
     model, choice seeds, seven disturbance families) heads on a λ_roll = 1 model scored
-    294–302 of 350 against 306–309 on the plain one (README).
+    294–302 of 350 against 306–309 on the plain one (docs/world-model.md).
 
     rec_both_sides (first-order only; off, the paper's, by default): L_rec also on a frame
     drawn as far before s_0 as s_t lies after it (``rec_before`` in the log), so that the
     decoupled autoencoder covers the states backward prediction reaches. Trained on s_t
     after s_0 alone, g_dyn(f_dyn(s_{a−16}; s_a); s_a) erred 0.31–0.43 on door-open-v3
-    against 0.0003 for the frame 16 after (README)."""
+    against 0.0003 for the frame 16 after (docs/world-model.md)."""
 
     rec_weight: float = 1.0
     velocity_weight: float = 1.0
