@@ -148,8 +148,12 @@ class EpisodeWriter:
 
 def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]]) -> int:
     """Write the episodes of several demonstration files into one (atomic), for a model of
-    several tasks: every episode keeps its own goal and is tagged with the task it came from
-    (attribute ``task``). The files must share observation keys and the action layout."""
+    several tasks or one task's data from several collections: every episode keeps its own
+    goal and is tagged with the task it came from (attribute ``task``). The files must share
+    observation keys and the action layout. The merged file's ``env_name`` names each task
+    once (files of one task keep its name, so a later collection can append to them), and a
+    flag any input sets true (a cut such as ``after_goal_moved``) is true of the merged file:
+    some of its episodes have it."""
     if not inputs:
         raise EpisodeFileError("nothing to merge: no input files")
     readers = [EpisodeReader(p) for p in inputs]
@@ -180,7 +184,8 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
                     data[f"demo_{n}"].attrs["task"] = task
                     total += int(data[f"demo_{n}"]["actions"].shape[0])
                     n += 1
-        env_args = {**first.env_args, "env_name": "+".join(tasks), "tasks": tasks}
+        flags = {k: True for r in readers for k, v in r.env_args.items() if v is True}
+        env_args = {**first.env_args, **flags, "env_name": "+".join(dict.fromkeys(tasks)), "tasks": tasks}
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["problem_info"] = json.dumps({"tasks": tasks, "language_instruction": "; ".join(
             str(r.problem_info.get("language_instruction", "")) for r in readers)})  # fmt: skip

@@ -270,11 +270,12 @@ def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(
 def test_the_object_velocity_is_its_recent_motion_and_a_file_gets_the_same_offline(tmp_path):
     """``object_vel`` is the object's displacement over the last 3 frames by their time, from the
     frames the environment stepped (a jump mid-episode shows in it); ``with_object_velocity``
-    adds it to a file recorded without it, value for value, and refuses a cut or foreign file."""
+    adds it to a file recorded without it, value for value, merged ones included, and refuses a
+    cut or foreign file, or a merged one with a cut among its inputs."""
     import dataclasses
 
     from odeplan.data import EpisodeReader
-    from odeplan.episode_writer import EpisodeWriter
+    from odeplan.episode_writer import EpisodeWriter, merge_files
     from sims.exceptions import SimConfigError
     from sims.runs import after_displaced, collect, with_object_velocity
 
@@ -299,6 +300,11 @@ def test_the_object_velocity_is_its_recent_motion_and_a_file_gets_the_same_offli
     assert after_displaced(bare, tmp_path / "cut.hdf5") == 1
     with pytest.raises(SimConfigError, match="uncut gym:Pusher-v5 file"):
         with_object_velocity(tmp_path / "cut.hdf5", tmp_path / "no.hdf5")
+    merge_files(tmp_path / "mixed.hdf5", [bare, tmp_path / "cut.hdf5"])  # a cut among the inputs
+    with pytest.raises(SimConfigError, match="after_displaced"):
+        with_object_velocity(tmp_path / "mixed.hdf5", tmp_path / "no.hdf5")
+    merge_files(tmp_path / "twice.hdf5", [bare, bare])  # one task's collections merged: still that task
+    assert with_object_velocity(tmp_path / "twice.hdf5", tmp_path / "twice_v.hdf5") == 2
     collect("push", 1, tmp_path / "push.hdf5", image_size=0, seed=20900, progress=False)
     with pytest.raises(SimConfigError, match="uncut gym:Pusher-v5 file"):
         with_object_velocity(tmp_path / "push.hdf5", tmp_path / "no.hdf5")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from odeplan.data import Episode, EpisodeReader
-from odeplan.episode_writer import EpisodeWriter
+from odeplan.episode_writer import EpisodeWriter, merge_files
 from sims import EpisodeFileError
 from sims.runs import collect
 
@@ -83,6 +83,23 @@ def test_interrupted_collection_keeps_finished_episodes_and_a_rerun_appends(tmp_
     assert not (tmp_path / "demo.hdf5.parts").exists()
     with pytest.raises(EpisodeFileError, match="holds 'push' episodes"):
         EpisodeWriter(path, {"env_name": "drawer"}, {})
+
+
+def test_merged_collections_of_one_task_keep_its_name_and_every_input_flag(tmp_path):
+    rng = np.random.default_rng(2)
+    whole, cut = tmp_path / "whole.hdf5", tmp_path / "cut.hdf5"
+    for path, extra in ((whole, {}), (cut, {"after_goal_moved": True})):
+        writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": 20.0, **extra}, {})
+        writer.add(fake_episode(4, len(extra), rng))
+        writer.close()
+    merged = tmp_path / "merged.hdf5"
+    assert merge_files(merged, [whole, cut]) == 2
+    reader = EpisodeReader(merged)
+    assert reader.env_args["env_name"] == "push" and reader.env_args["tasks"] == ["push", "push"]
+    assert reader.env_args["after_goal_moved"] is True  # one of its episodes is cut
+    more = EpisodeWriter(merged, {"env_name": "push", "frame_rate": 20.0}, {})  # a later collection appends
+    more.add(fake_episode(5, 7, rng))
+    assert more.close() == 3
 
 
 def test_collect_records_expert_episodes_and_resumes(tmp_path):
