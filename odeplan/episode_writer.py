@@ -25,6 +25,9 @@ from odeplan.exceptions import EpisodeFileError
 __all__ = ["EpisodeWriter", "merge_files"]
 
 # Recording settings that episodes of one file must share (mixing them would mix datasets).
+# What a cut of a collection reads (its disturbances' times, its takeover window): a merged file
+# keeps one only where every input recorded the same, and otherwise each input's under ``per_input``.
+PER_COLLECTION = ("disturbances", "labelled")
 SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
 
 
@@ -153,7 +156,8 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
     observation keys and the action layout. The merged file's ``env_name`` names each task
     once (files of one task keep its name, so a later collection can append to them), and a
     flag any input sets true (a cut such as ``after_goal_moved``) is true of the merged file:
-    some of its episodes have it."""
+    some of its episodes have it. Recordings that differ between inputs (``PER_COLLECTION``)
+    are kept per input, not as if the first one's held for all."""
     if not inputs:
         raise EpisodeFileError("nothing to merge: no input files")
     readers = [EpisodeReader(p) for p in inputs]
@@ -185,7 +189,12 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
                     total += int(data[f"demo_{n}"]["actions"].shape[0])
                     n += 1
         flags = {k: True for r in readers for k, v in r.env_args.items() if v is True}
-        env_args = {**first.env_args, **flags, "env_name": "+".join(dict.fromkeys(tasks)), "tasks": tasks}
+        differing = {k: [r.env_args.get(k) for r in readers] for k in PER_COLLECTION
+                     if len({json.dumps(r.env_args.get(k), sort_keys=True) for r in readers}) > 1}  # fmt: skip
+        env_args = {k: v for k, v in {**first.env_args, **flags}.items() if k not in differing}
+        env_args.update({"env_name": "+".join(dict.fromkeys(tasks)), "tasks": tasks})
+        if differing:
+            env_args["per_input"] = differing
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["problem_info"] = json.dumps({"tasks": tasks, "language_instruction": "; ".join(
             str(r.problem_info.get("language_instruction", "")) for r in readers)})  # fmt: skip

@@ -242,7 +242,7 @@ def after_handover(src: str | Path, out: str | Path, min_frames: int = 20) -> in
     are dropped. Before the handover the frames hold the expert's labels at the learner's
     states (DAgger's); after it, the expert's own recovery from them. Returns the count."""
     reader = EpisodeReader(src)
-    window = (reader.env_args.get("labelled") or {}).get("takeover_s")
+    window = (_recorded(reader, "labelled") or {}).get("takeover_s")
     if window is None:
         raise SimConfigError(f"{src} was not recorded with collect --takeover: no handover to cut at")
     return _cut(reader, out, "after_handover", lambda ep: takeover_time(ep.seed, tuple(window)), "left", min_frames)
@@ -256,7 +256,7 @@ def after_goal_moved(src: str | Path, out: str | Path, min_frames: int = 20) -> 
     motion toward another, and the goal position in the observed state jumps at the move.
     Returns the count."""
     reader = EpisodeReader(src)
-    moved = [d for d in reader.env_args.get("disturbances") or [] if d.get("name") == "goal"]
+    moved = [d for d in _recorded(reader, "disturbances") or [] if d.get("name") == "goal"]
     if not moved:
         raise SimConfigError(f"{src} was not recorded with collect --disturbances goal: no move to cut at")
     after = float(moved[0]["at_s"]) + 1e-6  # the frame at the move itself (recorded as 1.500000000000001 s) goes too
@@ -269,7 +269,7 @@ def after_displaced(src: str | Path, out: str | Path, min_frames: int = 20) -> i
     frames before it carry labels up to the head's horizon ahead, and those after the move
     are the expert's answer to a jump no observation before it shows. Returns the count."""
     reader = EpisodeReader(src)
-    moved = [d for d in reader.env_args.get("disturbances") or [] if d.get("name") == "displace"]
+    moved = [d for d in _recorded(reader, "disturbances") or [] if d.get("name") == "displace"]
     if not moved:
         raise SimConfigError(f"{src} was not recorded with collect --disturbances displace: no move to cut at")
     if reader.env_args.get("after_displaced"):
@@ -304,6 +304,15 @@ def with_object_velocity(src: str | Path, out: str | Path) -> int:
 
 
 CUT_TAGS = ("after_handover", "after_goal_moved", "after_displaced")  # env_args flags of files cut by ``_cut``
+
+
+def _recorded(reader: EpisodeReader, key: str) -> Any:
+    """A collection's recording ``key`` (its disturbances, its labelling), which a cut reads;
+    a merged file whose inputs recorded different ones cannot say which episode had which."""
+    if key in (reader.env_args.get("per_input") or {}):
+        raise SimConfigError(f"{reader.path} merges collections recorded with different {key}: "
+                             "cut each collection before merging them")  # fmt: skip
+    return reader.env_args.get(key)
 
 
 def _cut(

@@ -102,6 +102,27 @@ def test_merged_collections_of_one_task_keep_its_name_and_every_input_flag(tmp_p
     assert more.close() == 3
 
 
+def test_a_merge_of_collections_with_other_disturbances_keeps_each_and_refuses_a_cut(tmp_path):
+    from sims.exceptions import SimConfigError
+    from sims.runs import after_goal_moved
+
+    rng = np.random.default_rng(3)
+    paths = [tmp_path / "late.hdf5", tmp_path / "start.hdf5", tmp_path / "late2.hdf5"]
+    for path, at_s in zip(paths, (1.5, 0.0, 1.5), strict=True):
+        writer = EpisodeWriter(path, {"env_name": "push", "disturbances": [{"name": "goal", "at_s": at_s}]}, {})
+        writer.add(fake_episode(30, int(at_s * 10), rng))
+        writer.close()
+    merge_files(tmp_path / "same.hdf5", [paths[0], paths[2]])  # one recording: kept as it is
+    assert EpisodeReader(tmp_path / "same.hdf5").env_args["disturbances"] == [{"name": "goal", "at_s": 1.5}]
+    merge_files(tmp_path / "mixed.hdf5", paths[:2])
+    env_args = EpisodeReader(tmp_path / "mixed.hdf5").env_args
+    assert "disturbances" not in env_args  # the first input's would be wrong for the second's episodes
+    assert [d[0]["at_s"] for d in env_args["per_input"]["disturbances"]] == [1.5, 0.0]
+    with pytest.raises(SimConfigError, match="different disturbances: cut each collection before merging"):
+        after_goal_moved(tmp_path / "mixed.hdf5", tmp_path / "cut.hdf5")
+    assert not (tmp_path / "cut.hdf5").exists()
+
+
 def test_collect_records_expert_episodes_and_resumes(tmp_path):
     path = tmp_path / "reach.hdf5"
     summary = collect("reach", 2, path, image_size=16, progress=False)
