@@ -25,10 +25,10 @@ from odeplan.exceptions import EpisodeFileError
 __all__ = ["EpisodeWriter", "merge_files"]
 
 # Recording settings that episodes of one file must share (mixing them would mix datasets).
+SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
 # What a cut of a collection reads (its disturbances' times, its takeover window): a merged file
 # keeps one only where every input recorded the same, and otherwise each input's under ``per_input``.
 PER_COLLECTION = ("disturbances", "labelled")
-SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
 
 
 def _setting(env_args: dict[str, Any], key: str) -> Any:
