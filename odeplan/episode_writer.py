@@ -26,9 +26,12 @@ __all__ = ["EpisodeWriter", "merge_files"]
 
 # Recording settings that episodes of one file must share (mixing them would mix datasets).
 SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
-# What a cut of a collection reads (its disturbances' times, its takeover window): a merged file
-# keeps one only where every input recorded the same, and otherwise each input's under ``per_input``.
-PER_COLLECTION = ("disturbances", "labelled")
+# What a cut of a collection reads (its disturbances' times, its takeover window), and how each
+# collection was made (its DART noise, its task's arguments): a merged file keeps one only where
+# every input recorded the same, and otherwise each input's under ``per_input``.
+PER_COLLECTION = ("disturbances", "labelled", "target_noise", "env_kwargs", "settle_frames")
+# The clock of the episodes: a file has one frame rate (``EpisodeReader.fps``), so inputs must agree.
+SAME_CLOCK = ("frame_rate", "physics_rate")
 
 
 def _setting(env_args: dict[str, Any], key: str) -> Any:
@@ -91,6 +94,11 @@ class EpisodeWriter:
                     f"{self.path} was recorded with other settings ({said}); collect into a new file, "
                     "or repeat the file's settings to add to it"
                 )
+            if reader.env_args.get("per_input"):
+                raise EpisodeFileError(
+                    f"{self.path} merges collections recorded with different "
+                    f"{', '.join(reader.env_args['per_input'])}: collect into a new file and merge it in"
+                )
             self._existing, self._seeds = len(reader), list(reader.seeds)
         for part in self._part_files():
             with h5py.File(part, "r") as f:
@@ -149,6 +157,13 @@ class EpisodeWriter:
         return n
 
 
+def _per_collection(env_args: dict[str, Any], key: str) -> Any:
+    """What a file recorded for ``key``; for a merged file whose inputs differed in it, their
+    values (``{"per_input": [...]}``), so that a merge of merged files keeps every collection's."""
+    inner = (env_args.get("per_input") or {}).get(key)
+    return env_args.get(key) if inner is None else {"per_input": inner}
+
+
 def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]]) -> int:
     """Write the episodes of several demonstration files into one (atomic), for a model of
     several tasks or one task's data from several collections: every episode keeps its own
@@ -157,7 +172,8 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
     once (files of one task keep its name, so a later collection can append to them), and a
     flag any input sets true (a cut such as ``after_goal_moved``) is true of the merged file:
     some of its episodes have it. Recordings that differ between inputs (``PER_COLLECTION``)
-    are kept per input, not as if the first one's held for all."""
+    are kept per input, not as if the first one's held for all; inputs at other frame or
+    physics rates (``SAME_CLOCK``) are refused, since the file has one clock."""
     if not inputs:
         raise EpisodeFileError("nothing to merge: no input files")
     readers = [EpisodeReader(p) for p in inputs]
@@ -169,6 +185,11 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
     for r in readers:
         if r.env_args.get("action_layout") != layout:
             raise EpisodeFileError(f"{r.path} records another action layout than {first.path}")
+        for key in SAME_CLOCK:
+            theirs, ours = r.env_args.get(key), first.env_args.get(key)
+            if theirs != ours:
+                raise EpisodeFileError(f"{r.path} records {key} {theirs!r}, {first.path} {ours!r}: "
+                                       "episodes of one file share one clock")  # fmt: skip
         with h5py.File(r.path, "r") as f:
             obs = f["data"][r.names[0]]["obs"]
             theirs = {k: obs[k].shape[1:] for k in obs}
@@ -189,12 +210,14 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
                     total += int(data[f"demo_{n}"]["actions"].shape[0])
                     n += 1
         flags = {k: True for r in readers for k, v in r.env_args.items() if v is True}
-        differing = {k: [r.env_args.get(k) for r in readers] for k in PER_COLLECTION
-                     if len({json.dumps(r.env_args.get(k), sort_keys=True) for r in readers}) > 1}  # fmt: skip
-        env_args = {k: v for k, v in {**first.env_args, **flags}.items() if k not in differing}
+        recorded = {k: [_per_collection(r.env_args, k) for r in readers] for k in PER_COLLECTION}
+        per_input = {k: v for k, v in recorded.items() if len({json.dumps(x, sort_keys=True) for x in v}) > 1}
+        kept = first.env_args.get("per_input") or {}  # all inputs mixed alike: still mixed
+        per_input.update({k: v for k, v in kept.items() if k not in per_input})
+        env_args = {k: v for k, v in {**first.env_args, **flags}.items() if k not in per_input and k != "per_input"}
         env_args.update({"env_name": "+".join(dict.fromkeys(tasks)), "tasks": tasks})
-        if differing:
-            env_args["per_input"] = differing
+        if per_input:
+            env_args["per_input"] = per_input
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["problem_info"] = json.dumps({"tasks": tasks, "language_instruction": "; ".join(
             str(r.problem_info.get("language_instruction", "")) for r in readers)})  # fmt: skip

@@ -121,6 +121,28 @@ def test_a_merge_of_collections_with_other_disturbances_keeps_each_and_refuses_a
     with pytest.raises(SimConfigError, match="different disturbances: cut each collection before merging"):
         after_goal_moved(tmp_path / "mixed.hdf5", tmp_path / "cut.hdf5")
     assert not (tmp_path / "cut.hdf5").exists()
+    merge_files(tmp_path / "again.hdf5", [tmp_path / "mixed.hdf5", paths[2]])  # a merge of a merge keeps all three
+    nested = EpisodeReader(tmp_path / "again.hdf5").env_args["per_input"]["disturbances"]
+    assert [d[0]["at_s"] for d in nested[0]["per_input"]] == [1.5, 0.0] and nested[1][0]["at_s"] == 1.5
+
+
+def test_a_merge_keeps_each_inputs_dart_noise_and_refuses_another_clock(tmp_path):
+    rng = np.random.default_rng(4)
+    clean, dart, slow = tmp_path / "clean.hdf5", tmp_path / "dart.hdf5", tmp_path / "slow.hdf5"
+    for path, noise, rate in ((clean, 0.0, 20.0), (dart, 0.03, 20.0), (slow, 0.0, 10.0)):
+        writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": rate, "target_noise": noise}, {})
+        writer.add(fake_episode(4, 0, rng))
+        writer.close()
+    merged = tmp_path / "merged.hdf5"
+    assert merge_files(merged, [clean, dart]) == 2
+    env_args = EpisodeReader(merged).env_args
+    assert "target_noise" not in env_args and env_args["per_input"]["target_noise"] == [0.0, 0.03]
+    assert EpisodeReader(merged).fps == 20.0
+    with pytest.raises(EpisodeFileError, match="different target_noise: collect into a new file and merge it in"):
+        EpisodeWriter(merged, {"env_name": "push", "frame_rate": 20.0, "target_noise": 0.0}, {})
+    with pytest.raises(EpisodeFileError, match=r"frame_rate 10.0, .* 20.0: episodes of one file share one clock"):
+        merge_files(tmp_path / "two_clocks.hdf5", [clean, slow])
+    assert not (tmp_path / "two_clocks.hdf5").exists() and len(EpisodeReader(merged)) == 2
 
 
 def test_collect_records_expert_episodes_and_resumes(tmp_path):
