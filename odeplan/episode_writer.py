@@ -161,7 +161,7 @@ def _per_collection(env_args: dict[str, Any], key: str) -> Any:
     """What a file recorded for ``key``; for a merged file whose inputs differed in it, their
     values (``{"per_input": [...]}``), so that a merge of merged files keeps every collection's."""
     inner = (env_args.get("per_input") or {}).get(key)
-    return env_args.get(key) if inner is None else {"per_input": inner}
+    return _setting(env_args, key) if inner is None else {"per_input": inner}
 
 
 def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]]) -> int:

@@ -133,6 +133,12 @@ def test_a_merge_keeps_each_inputs_dart_noise_and_refuses_another_clock(tmp_path
         writer = EpisodeWriter(path, {"env_name": "push", "frame_rate": rate, "target_noise": noise}, {})
         writer.add(fake_episode(4, 0, rng))
         writer.close()
+    before = tmp_path / "before.hdf5"  # written before target noise was recorded: none
+    writer = EpisodeWriter(before, {"env_name": "push", "frame_rate": 20.0}, {})
+    writer.add(fake_episode(4, 0, rng))
+    writer.close()
+    merge_files(tmp_path / "alike.hdf5", [before, clean])
+    assert "per_input" not in EpisodeReader(tmp_path / "alike.hdf5").env_args  # no noise recorded is no noise
     merged = tmp_path / "merged.hdf5"
     assert merge_files(merged, [clean, dart]) == 2
     env_args = EpisodeReader(merged).env_args
