@@ -19,7 +19,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from odeplan.data import FORMAT_VERSION, Episode, EpisodeReader, demo_index
+from odeplan.data import DEFAULT_FPS, FORMAT_VERSION, Episode, EpisodeReader, demo_index
 from odeplan.exceptions import EpisodeFileError
 
 __all__ = ["EpisodeWriter", "merge_files"]
@@ -185,8 +185,9 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
     for r in readers:
         if r.env_args.get("action_layout") != layout:
             raise EpisodeFileError(f"{r.path} records another action layout than {first.path}")
-        for key in SAME_CLOCK:
-            theirs, ours = r.env_args.get(key), first.env_args.get(key)
+        for key in SAME_CLOCK:  # a file that recorded no frame rate is read at the default one
+            default = DEFAULT_FPS if key == "frame_rate" else None
+            theirs, ours = r.env_args.get(key, default), first.env_args.get(key, default)
             if theirs != ours:
                 raise EpisodeFileError(f"{r.path} records {key} {theirs!r}, {first.path} {ours!r}: "
                                        "episodes of one file share one clock")  # fmt: skip

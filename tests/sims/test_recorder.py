@@ -134,7 +134,7 @@ def test_a_merge_keeps_each_inputs_dart_noise_and_refuses_another_clock(tmp_path
         writer.add(fake_episode(4, 0, rng))
         writer.close()
     before = tmp_path / "before.hdf5"  # written before target noise was recorded: none
-    writer = EpisodeWriter(before, {"env_name": "push", "frame_rate": 20.0}, {})
+    writer = EpisodeWriter(before, {"env_name": "push"}, {})  # nor its frame rate: the default 20 Hz
     writer.add(fake_episode(4, 0, rng))
     writer.close()
     merge_files(tmp_path / "alike.hdf5", [before, clean])
