@@ -30,8 +30,9 @@ SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_
 # collection was made (its DART noise, its task's arguments): a merged file keeps one only where
 # every input recorded the same, and otherwise each input's under ``per_input``.
 PER_COLLECTION = ("disturbances", "labelled", "target_noise", "env_kwargs", "settle_frames")
-# The clock of the episodes: a file has one frame rate (``EpisodeReader.fps``), so inputs must agree.
-SAME_CLOCK = ("frame_rate", "physics_rate")
+# The clock of the episodes: a file has one frame rate (``EpisodeReader.fps``), so inputs must agree;
+# each with what a file that recorded none is read at.
+SAME_CLOCK = {"frame_rate": DEFAULT_FPS, "physics_rate": None}
 
 
 def _setting(env_args: dict[str, Any], key: str) -> Any:
@@ -185,8 +186,7 @@ def merge_files(out: str | os.PathLike[str], inputs: list[str | os.PathLike[str]
     for r in readers:
         if r.env_args.get("action_layout") != layout:
             raise EpisodeFileError(f"{r.path} records another action layout than {first.path}")
-        for key in SAME_CLOCK:  # a file that recorded no frame rate is read at the default one
-            default = DEFAULT_FPS if key == "frame_rate" else None
+        for key, default in SAME_CLOCK.items():
             theirs, ours = r.env_args.get(key, default), first.env_args.get(key, default)
             if theirs != ours:
                 raise EpisodeFileError(f"{r.path} records {key} {theirs!r}, {first.path} {ours!r}: "
