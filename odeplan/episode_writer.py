@@ -25,11 +25,14 @@ from odeplan.exceptions import EpisodeFileError
 __all__ = ["EpisodeWriter", "merge_files"]
 
 # Recording settings that episodes of one file must share (mixing them would mix datasets).
-SETTINGS = ("env_kwargs", "frame_rate", "physics_rate", "target_noise", "action_layout", "labelled", "disturbances")
+SETTINGS = (
+    "env_kwargs", "frame_rate", "physics_rate", "target_noise", "target_noise_after", "action_layout", "labelled",
+    "disturbances",
+)  # fmt: skip
 # What a cut of a collection reads (its disturbances' times, its takeover window), and how each
 # collection was made (its DART noise, its task's arguments): a merged file keeps one only where
 # every input recorded the same, and otherwise each input's under ``per_input``.
-PER_COLLECTION = ("disturbances", "labelled", "target_noise", "env_kwargs", "settle_frames")
+PER_COLLECTION = ("disturbances", "labelled", "target_noise", "target_noise_after", "env_kwargs", "settle_frames")
 # The clock of the episodes: a file has one frame rate (``EpisodeReader.fps``), so inputs must agree;
 # each with what a file that recorded none is read at.
 SAME_CLOCK = {"frame_rate": DEFAULT_FPS, "physics_rate": None}

@@ -26,7 +26,7 @@ from sims.core.drivers import (
     make_driver,
     shipped_checkpoint,
 )  # fmt: skip
-from sims.core.loop import EpisodeResult, run_episode, summarise
+from sims.core.loop import EpisodeResult, check_target_noise, run_episode, summarise
 from sims.core.recording import record_demos
 from sims.core.seeds import parse_conditions, select_seeds, write_seeds
 from sims.core.video import write_video
@@ -137,11 +137,14 @@ def collect(
     frame_rate: float | None = None, driver: str = "expert", checkpoint: str | Path | None = None,
     mode: str = "velocity", disturbances: str | None = None, takeover: tuple[float, float] | None = None,
     latency_ms: float | None = None, settle_frames: int = 0, seeds: Sequence[int] | None = None,
+    target_noise_after: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Record ``episodes`` scripted-expert demonstrations of ``task`` into ``out`` (resumes a
     partial file; refuses one recorded with other settings). Attempt j uses seed ``seed + j``;
     failed attempts are skipped unless ``keep_failures``, diverged ones always. ``target_noise``
-    > 0: DART demonstrations (see ``run_episode``), recorded in the file's ``env_args``.
+    > 0: DART demonstrations (see ``run_episode``), recorded in the file's ``env_args``;
+    ``target_noise_after``: that noise from each episode's disturbance event on (with
+    ``disturbances``), recorded beside it.
     ``frame_rate`` [Hz]: the Panda tasks' recording rate (20 by default); benchmark tasks
     record at their own. ``driver`` 'planner' or 'bc' (from ``checkpoint``, head ``mode``):
     the learnt policy drives and the scripted expert's targets at the states it reaches are
@@ -163,8 +166,10 @@ def collect(
             raise SimConfigError(f"seeds must be a non-empty, strictly increasing list, got {seeds[:8]}…")
     if settle_frames < 0:
         raise SimConfigError(f"settle_frames counts frames recorded after success: >= 0, got {settle_frames}")
-    if not (np.isfinite(target_noise) and target_noise >= 0):
-        raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
+    check_target_noise(target_noise, target_noise_after)
+    if target_noise_after is not None and not disturbances:
+        raise SimConfigError(f"target_noise_after {target_noise_after} sets the noise after a disturbance's event: "
+                             "give disturbances too")  # fmt: skip
     if takeover is not None:
         if driver == "expert":
             raise SimConfigError("takeover hands control from a learnt driver to the expert: give driver planner or bc")
@@ -183,6 +188,8 @@ def collect(
     env = registry.make_env(task, image_size=image_size, **kw)
     try:
         env_args = {**env.env_args(), "target_noise": float(target_noise)}
+        if target_noise_after is not None:  # absent otherwise, as in files written before the option
+            env_args["target_noise_after"] = float(target_noise_after)
         if settle_frames:  # absent otherwise, as in files written before the option
             env_args["settle_frames"] = int(settle_frames)
         acting: Any = ExpertDriver(env)
@@ -207,7 +214,7 @@ def collect(
             if takeover is not None:
                 acting.takeover_s = takeover_time(k, takeover)
             return run_episode(env, acting, k, record=True, target_noise=target_noise, disturbance=disturbance,
-                               settle_frames=settle_frames)  # fmt: skip
+                               settle_frames=settle_frames, target_noise_after=target_noise_after)  # fmt: skip
 
         desc = f"collect {task}" + (f" ({driver}, expert labels)" if driver != "expert" else "")
         return record_demos(play, writer, episodes, seed, keep_failures, max_attempts, progress, desc, seeds)

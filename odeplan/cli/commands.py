@@ -26,6 +26,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         keep_failures=args.keep_failures,
         target_noise=args.target_noise,
+        target_noise_after=args.target_noise_after,
         progress=not args.quiet,
         driver=args.driver,
         checkpoint=args.checkpoint,

@@ -69,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="std of noise on the executed targets' positions (rad or m), held per frame; clean targets recorded",
     )
     p.add_argument(
+        "--target-noise-after",
+        type=float,
+        default=None,
+        help="with --disturbances: that noise's std from the disturbance's event on (default: unchanged)",
+    )
+    p.add_argument(
         "--driver",
         choices=("expert", "planner", "bc"),
         default="expert",

@@ -158,10 +158,17 @@ def checked_target(
 ON_DIVERGENCE = ("fault", "raise")
 
 
+def check_target_noise(target_noise: float, after: float | None = None) -> None:
+    """DART noise's standard deviations (before and from a disturbance's event on) are finite and >= 0."""
+    for name, value in (("target_noise", target_noise), ("target_noise_after", after)):
+        if value is not None and not (np.isfinite(value) and value >= 0):
+            raise SimConfigError(f"{name} must be a finite standard deviation >= 0, got {value}")
+
+
 def run_episode(
     env: LoopEnv, driver: Driver, seed: int, *, view: View | None = None, record: bool = False,
     target_noise: float = 0.0, on_divergence: str = "fault", disturbance: Disturbance | None = None,
-    settle_frames: int = 0,
+    settle_frames: int = 0, target_noise_after: float | None = None,
 ) -> EpisodeResult:  # fmt: skip
     """One closed-loop episode from ``seed``; never raises on a driver or tracker fault.
 
@@ -169,7 +176,10 @@ def run_episode(
     the observation, the target in force, MuJoCo's state; the terminal observation too);
     ``target_noise`` > 0: the executed target is the driver's plus Gaussian noise of that
     standard deviation on its position dimensions, drawn once per frame, while the clean
-    target is recorded (DART); ``on_divergence``: 'fault' ends a diverged episode as a failed
+    target is recorded (DART); ``target_noise_after``: that noise's standard deviation from the
+    disturbance's first event on (the object moved, the arm shoved, the goal moved; None: as
+    before it), so that the expert's recovery runs closer to clean while its states still vary
+    before the event; ``on_divergence``: 'fault' ends a diverged episode as a failed
     one, 'raise' raises ``DivergedError``; ``disturbance``: what goes wrong during the episode
     (``sims.core.disturbances``; the same for every policy on the same seed);
     ``settle_frames`` > 0, recording: after the success that ends the episode the driver goes
@@ -178,21 +188,22 @@ def run_episode(
     disturbance = disturbance or Disturbance()
     disturbance.check(env)
     with disturbance.episode(env, driver) as disturbed:
-        return _run_episode(env, disturbed, seed, view, record, target_noise, on_divergence, disturbance,
-                            settle_frames)  # fmt: skip
+        return _run_episode(env, disturbed, seed, view, record, (target_noise, target_noise_after), on_divergence,
+                            disturbance, settle_frames)  # fmt: skip
 
 
 def _run_episode(
-    env: LoopEnv, driver: Driver, seed: int, view: View | None, record: bool, target_noise: float,
-    on_divergence: str, disturbance: Disturbance, settle_frames: int = 0,
+    env: LoopEnv, driver: Driver, seed: int, view: View | None, record: bool,
+    target_noise: tuple[float, float | None], on_divergence: str, disturbance: Disturbance, settle_frames: int = 0,
 ) -> EpisodeResult:  # fmt: skip
     if on_divergence not in ON_DIVERGENCE:
         raise SimConfigError(f"on_divergence must be one of {ON_DIVERGENCE}, got {on_divergence!r}")
     if settle_frames < 0 or (settle_frames and not record):
         raise SimConfigError(f"settle_frames records frames after success: >= 0 and only when recording, got "
                              f"{settle_frames} with record={record}")  # fmt: skip
-    if not (np.isfinite(target_noise) and target_noise >= 0):
-        raise SimConfigError(f"target_noise must be a finite standard deviation >= 0, got {target_noise}")
+    check_target_noise(*target_noise)
+    std, after = target_noise  # the noise in force, and from the disturbance's first event on
+    noisy = std > 0 or bool(after)
     obs = env.reset(seed)
     if env.goal is None:
         raise SimConfigError(f"{env.task}: reset set no goal")
@@ -226,6 +237,7 @@ def _run_episode(
         event = disturbance.act(env, t)
         if event is not None:
             events.append(event.message)
+            std = std if after is None else after
             if event.goal is not None:
                 try:
                     driver.set_goal(event.goal)
@@ -234,13 +246,13 @@ def _run_episode(
         decide(driver, observe, t, faults)
         last = checked_target(driver, t, lo, hi, last, faults)
         frame_start = step % frame_steps == 0
-        if frame_start and target_noise > 0:
-            noise[: env.position_dims] = rng.normal(0.0, target_noise, env.position_dims)
+        if frame_start and noisy:
+            noise[: env.position_dims] = rng.normal(0.0, std, env.position_dims)
         if buffer is not None and frame_start:
             labeller = getattr(driver, "label", None)  # DAgger (``Labelled``): the expert's target is recorded
             buffer.step(env.observe(), t, env.physics_state(), last if labeller is None else labeller(t))
         errors.append(env.target_error(last))
-        env.control_step(np.clip(last + noise, lo, hi) if target_noise > 0 else last)
+        env.control_step(np.clip(last + noise, lo, hi) if noisy else last)
         step += 1
         diverged = guard.check(env.data)
         if diverged is not None:

@@ -254,6 +254,29 @@ def test_target_noise_perturbs_what_is_executed_and_records_the_clean_expert(tmp
         collect("gym:Pusher-v5", 1, tmp_path / "bad.hdf5", image_size=0, progress=False, target_noise=-0.01)
 
 
+def test_target_noise_after_changes_the_noise_from_the_disturbance_on_and_nothing_before(tmp_path):
+    from odeplan.data import EpisodeReader
+    from sims.runs import collect
+
+    runs = {"plain": None, "same": 0.03, "split": 0.0}
+    for name, after in runs.items():
+        collect("gym:Pusher-v5", 1, tmp_path / f"{name}.hdf5", image_size=0, seed=10300, progress=False,
+                keep_failures=True, target_noise=0.03, disturbances="displace", target_noise_after=after)  # fmt: skip
+    plain, same, split = (EpisodeReader(tmp_path / f"{n}.hdf5") for n in runs)
+    assert "target_noise_after" not in plain.env_args and split.env_args["target_noise_after"] == 0.0
+    a, b, c = (r.episode(0).obs["joint_states"] for r in (plain, same, split))
+    np.testing.assert_array_equal(a, b)  # the same noise after as before: the episode of plain DART, bit for bit
+    move = 40  # the object is moved at 2.0 s, frame 40 at 20 Hz; the arm has not yet felt the new noise
+    np.testing.assert_array_equal(a[: move + 1], c[: move + 1])
+    assert np.abs(a[move + 2 :] - c[move + 2 :]).max() > 0.003  # from then on the clean expert's targets are run
+    with pytest.raises(ValueError, match="give disturbances too"):
+        collect("gym:Pusher-v5", 1, tmp_path / "bad.hdf5", image_size=0, progress=False, target_noise=0.03,
+                target_noise_after=0.01)  # fmt: skip
+    with pytest.raises(ValueError, match="target_noise_after must be a finite"):
+        collect("gym:Pusher-v5", 1, tmp_path / "bad.hdf5", image_size=0, progress=False, target_noise=0.03,
+                disturbances="displace", target_noise_after=-0.01)  # fmt: skip
+
+
 def test_bench_suite_gym_prepares_from_noisy_demonstrations_and_reports_returns(tmp_path):
     from odeplan.data import EpisodeReader
     from sims.bench.suite import bench_suite
