@@ -188,9 +188,11 @@ class ObjectDisplaced(Once):
     at_s: float = 2.0
 
     def happen(self, env: Any, t: float) -> Event:
-        moved = env.displace_object(self.distance_m * _direction(self.rng))
+        direction = _direction(self.rng)
+        moved = env.displace_object(self.distance_m * direction)
+        heading = np.degrees(np.arctan2(direction[1], direction[0]))  # which moves fail is read from it
         return Event(f"object {'displaced' if moved else 'could not be displaced'} {self.distance_m * 100:.1f} cm "
-                     f"at {t:.2f} s")  # fmt: skip
+                     f"at {t:.2f} s, heading {heading:+.0f} deg from the world's x axis")  # fmt: skip
 
 
 @dataclass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -94,6 +95,9 @@ def test_object_displaced_once_by_its_distance(push):
     assert event is not None and "5.0 cm" in event.message
     after = push.observe()["object_state"][:2]
     assert np.linalg.norm(after - before) == pytest.approx(0.05, abs=1e-6)
+    heading = float(re.search(r"heading ([+-]\d+) deg", event.message).group(1))  # the move's direction, reported
+    moved = np.degrees(np.arctan2(*(after - before)[::-1]))
+    assert abs((heading - moved + 180) % 360 - 180) <= 0.5
     assert d.act(push, 0.6) is None  # once
 
 
@@ -230,3 +234,20 @@ def test_bench_robust_end_to_end_the_planner_survives_stale_observations(tmp_pat
     assert stale["success_rate"] >= 0.75 and stale["limit_violations"] == 0 and stale["diverged"] == 0
     assert stale["violation_seeds"] == {} and set(stale["failed_seeds"]) <= {1000, 1001, 1002, 1003}
     assert result["nominal"]["limit_violations"] == 0
+
+
+def test_bench_robust_says_each_seeds_move_so_failures_can_be_read_by_direction(tmp_path):
+    """``events_by_seed``: every displaced episode's event, with the heading drawn from its seed."""
+    import json
+    import zlib
+
+    from odeplan.cli import main
+
+    report = tmp_path / "robust.json"
+    assert main(["bench", "robust", "--task", "gym:Pusher-v5", "--policy", "expert", "--disturbances", "displace",
+                 "--episodes", "2", "--seed", "1001", "--json", str(report), "--quiet"]) == 0  # fmt: skip
+    row = json.loads(report.read_text())["disturbances"]["displace"]
+    assert set(row["events_by_seed"]) == {"1001", "1002"}
+    for seed, (message,) in row["events_by_seed"].items():
+        angle = np.random.default_rng([int(seed), zlib.crc32(b"displace")]).uniform(-np.pi, np.pi)  # its stream
+        assert f"heading {np.degrees(angle):+.0f} deg" in message, message
