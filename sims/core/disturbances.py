@@ -185,14 +185,12 @@ class ObjectDisplaced(Once):
     name: ClassVar[str] = "displace"
     needs: ClassVar[str | None] = "object"
     distance_m: float = 0.05
-    at_s: float = 2.0
 
     def happen(self, env: Any, t: float) -> Event:
-        direction = _direction(self.rng)
-        moved = env.displace_object(self.distance_m * direction)
-        heading = np.degrees(np.arctan2(direction[1], direction[0]))  # which moves fail is read from it
-        return Event(f"object {'displaced' if moved else 'could not be displaced'} {self.distance_m * 100:.1f} cm "
-                     f"at {t:.2f} s, heading {heading:+.0f} deg from the world's x axis")  # fmt: skip
+        d = _direction(self.rng)  # its heading is in the message: which moves fail is read from it
+        moved = env.displace_object(self.distance_m * d)
+        return Event(f"object {'displaced' if moved else 'could not be displaced'} {self.distance_m * 100:.1f} cm at "
+                     f"{t:.2f} s, heading {np.degrees(np.arctan2(d[1], d[0])):+.0f} deg from the x axis")  # fmt: skip
 
 
 @dataclass
