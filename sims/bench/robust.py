@@ -120,7 +120,6 @@ def _run(
     results.sort(key=lambda r: r.seed)
     summary = summarise(results)
     row = {k: summary[k] for k in KEPT}
-    row["events"] = [r.events for r in results[:3]]
     row["events_by_seed"] = {r.seed: r.events for r in results if r.events}  # which moves failed, seed by seed
     row["failed_seeds"] = [r.seed for r in results if not r.success]
     row["violation_seeds"] = {r.seed: r.limit_violations for r in results if r.limit_violations}  # steps past a limit
